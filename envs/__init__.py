@@ -1,0 +1,1 @@
+"""Episodic Gymnasium environments that score whole trajectories (registered as ``rcnmp/...``)."""

@@ -1,0 +1,25 @@
+"""rcnmp_opt: reward-conditioned trajectory optimization with an ask/tell loop.
+
+Importing the package registers the ``rcnmp/...`` Gymnasium environments.
+"""
+
+from __future__ import annotations
+
+from rcnmp_opt import envs as envs  # registers the environments
+from rcnmp_opt.base import BaseOptimizer, Candidate, OptimizeResult
+from rcnmp_opt.checkpoint import CheckpointError
+from rcnmp_opt.optimizer import RCNMPConfig, RCNMPOptimizer
+from rcnmp_opt.rollout import RolloutResult, rollout
+
+__all__ = [
+    "BaseOptimizer",
+    "Candidate",
+    "CheckpointError",
+    "OptimizeResult",
+    "RCNMPConfig",
+    "RCNMPOptimizer",
+    "RolloutResult",
+    "rollout",
+]
+
+__version__ = "0.1.0.dev0"

@@ -1,0 +1,436 @@
+"""The optimizer protocol shared by RC-NMP and every baseline.
+
+An optimizer proposes whole trajectories with :meth:`BaseOptimizer.ask` and learns from their
+episodic rewards with :meth:`BaseOptimizer.tell` (rewards are maximized). The bookkeeping that
+every algorithm needs (candidate ids, validation, failed evaluations, best-so-far, stop criteria,
+random generators, checkpoints) lives here once; an algorithm implements three hooks:
+
+- ``_propose(n) -> list[Proposal]``: the trajectories of the next generation;
+- ``_update(batch)``: learn from a completed generation (a list of :class:`Evaluation`);
+- ``_algo_state()`` / ``_load_algo_state(state)``: the algorithm's own state.
+
+A generation is *completed* when every candidate of the latest ``ask`` has been told. Candidates of
+an older generation that are told late are kept and handed to the next ``_update`` with the rest.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar, NamedTuple
+
+import numpy as np
+import torch
+
+from rcnmp_opt import checkpoint
+
+__all__ = [
+    "BaseConfig",
+    "BaseOptimizer",
+    "Candidate",
+    "Evaluation",
+    "OptimizeResult",
+    "Proposal",
+    "as_trajectories",
+]
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One trajectory proposed by an optimizer.
+
+    Attributes:
+        id: unique within the optimizer's life (checkpoints included).
+        trajectory: array, shape (T, d), float64: the reference trajectory to execute.
+        generation: the generation that proposed it (0 is the initial population).
+        origin: how it was made: ``"init"``, ``"sample"``, ``"crossover"``, ``"mutation"``, ...
+        params: array, shape (n_params,), or None: the parameter vector of parameterized methods.
+    """
+
+    id: int
+    trajectory: np.ndarray
+    generation: int
+    origin: str
+    params: np.ndarray | None = None
+
+
+class Proposal(NamedTuple):
+    """What an algorithm's ``_propose`` returns per candidate."""
+
+    trajectory: np.ndarray
+    origin: str
+    params: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """A told candidate: its reward (``-inf`` when failed) and the info the caller passed."""
+
+    candidate: Candidate
+    reward: float
+    failed: bool = False
+    info: dict[str, Any] | None = None
+
+
+class OptimizeResult(NamedTuple):
+    """Best trajectory found so far and the effort spent."""
+
+    best_trajectory: np.ndarray | None
+    best_reward: float
+    evaluations: int
+    generations: int
+
+
+@dataclass(frozen=True)
+class BaseConfig:
+    """Settings every optimizer has: the stop criteria and the population size."""
+
+    population_size: int = 40
+    """Candidates per generation (``ask()`` without ``n``)."""
+    max_evaluations: int | None = None
+    """Stop once this many rollouts have been told (None: no limit)."""
+    max_generations: int | None = None
+    """Stop once this many generations have been completed (None: no limit)."""
+    target_reward: float | None = None
+    """Stop once a reward at least this high has been told (None: no target)."""
+
+    def __post_init__(self) -> None:
+        _check_positive(self, "population_size")
+        for name in ("max_evaluations", "max_generations"):
+            if getattr(self, name) is not None:
+                _check_positive(self, name)
+        if self.target_reward is not None and not math.isfinite(self.target_reward):
+            raise ValueError(f"target_reward must be finite, got {self.target_reward!r}")
+
+    def replace(self, **changes: Any) -> BaseConfig:
+        """A copy with ``changes``; unknown names raise ``TypeError``."""
+        return type(self).from_overrides(self, **changes)
+
+    @classmethod
+    def from_overrides(cls, base: BaseConfig | None = None, **overrides: Any) -> Any:
+        """``base`` (or the defaults) with ``overrides``; unknown names raise ``TypeError``."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(overrides) - names)
+        if unknown:
+            raise TypeError(
+                f"{cls.__name__} has no setting(s) {', '.join(map(repr, unknown))}; "
+                f"known settings: {', '.join(sorted(names))}"
+            )
+        if base is None:
+            return cls(**overrides)
+        if not isinstance(base, cls):
+            raise TypeError(f"config must be a {cls.__name__}, got {type(base).__name__}")
+        return dataclasses.replace(base, **overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _check_positive(config: Any, name: str) -> None:
+    value = getattr(config, name)
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+def as_trajectories(trajectories: Any, name: str = "initial_trajectories") -> np.ndarray:
+    """``(T, d)`` or ``(n, T, d)`` as a float64 array of shape ``(n, T, d)``."""
+    arr = np.asarray(trajectories, dtype=np.float64)
+    if arr.ndim == 2:
+        arr = arr[None]
+    if arr.ndim != 3 or arr.shape[0] < 1 or arr.shape[1] < 2 or arr.shape[2] < 1:
+        raise ValueError(
+            f"{name} must have shape (T, d) or (n, T, d) with T >= 2, d >= 1; "
+            f"got shape {np.shape(trajectories)}"
+        )
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr
+
+
+class BaseOptimizer(abc.ABC):
+    """Ask/tell optimizer of whole trajectories (rewards are maximized).
+
+    Subclasses set ``algorithm`` and ``config_class`` and implement the hooks listed in the module
+    docstring. Everything random goes through ``self.rng`` (numpy) and ``self.torch_rng``.
+    """
+
+    algorithm: ClassVar[str] = "base"
+    config_class: ClassVar[type[BaseConfig]] = BaseConfig
+
+    def __init__(
+        self,
+        initial_trajectories: Any,
+        *,
+        seed: int | None = None,
+        config: BaseConfig | None = None,
+        bounds: tuple[Any, Any] | None = None,
+        **overrides: Any,
+    ) -> None:
+        self.config = self.config_class.from_overrides(config, **overrides)
+        self.initial_trajectories = as_trajectories(initial_trajectories)
+        self.horizon, self.dim = self.initial_trajectories.shape[1:]
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        self.torch_rng = torch.Generator().manual_seed(
+            int(np.random.SeedSequence(seed).generate_state(1)[0]) if seed is None else seed
+        )
+        self.low, self.high = self._check_bounds(bounds)
+        self.generation = 0
+        self.evaluations = 0
+        self._next_id = 0
+        self._pending: dict[int, Candidate] = {}
+        self._told: list[Evaluation] = []
+        self._best_reward = -math.inf
+        self._best_trajectory: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_env(cls, env: Any, seed: int | None = None, **overrides: Any) -> BaseOptimizer:
+        """An optimizer for ``env``: ``T``, ``d`` and bounds from its action space, the initial
+        trajectory from ``info["initial_trajectory"]`` of ``env.reset(seed=seed)``."""
+        space = getattr(env, "action_space", None)
+        shape = getattr(space, "shape", None)
+        if shape is None or len(shape) != 2:
+            raise ValueError(
+                f"from_env needs an action space of shape (T, d), got {shape!r}; "
+                "for a parameter-vector action space use the unwrapped trajectory environment"
+            )
+        _, info = env.reset(seed=seed)
+        initial = info.get("initial_trajectory")
+        if initial is None:
+            initial = np.zeros(shape)
+        initial = as_trajectories(initial, 'info["initial_trajectory"]')
+        if initial.shape[1:] != tuple(shape):
+            raise ValueError(
+                f'info["initial_trajectory"] has shape {initial.shape[1:]}, expected {tuple(shape)}'
+            )
+        bounds = (np.asarray(space.low, float), np.asarray(space.high, float))
+        return cls(initial, seed=seed, bounds=bounds, **cls._env_overrides(env, overrides))
+
+    @classmethod
+    def _env_overrides(cls, env: Any, overrides: dict[str, Any]) -> dict[str, Any]:
+        """Hook: settings a subclass derives from the environment (user overrides win)."""
+        return overrides
+
+    def _check_bounds(self, bounds: tuple[Any, Any] | None) -> tuple[np.ndarray, np.ndarray]:
+        shape = (self.horizon, self.dim)
+        if bounds is None:
+            return np.full(shape, -np.inf), np.full(shape, np.inf)
+        low, high = (np.broadcast_to(np.asarray(b, float), shape).copy() for b in bounds)
+        if np.any(low > high):
+            raise ValueError("bounds: low must not exceed high")
+        return low, high
+
+    # ------------------------------------------------------------------ ask / tell
+    def ask(self, n: int | None = None) -> list[Candidate]:
+        """The next generation's candidates (``n`` of them, default ``population_size``)."""
+        if n is not None and (not isinstance(n, (int, np.integer)) or n < 1):
+            raise ValueError(f"n must be a positive integer or None, got {n!r}")
+        if self._told and not self._pending_in(self.generation):
+            self._complete_generation()
+        if self._pending_in(self.generation):
+            # Asking again before the generation was told: the untold ones become late tells.
+            self.generation += 1
+        proposals = self._propose(int(n) if n is not None else self.config.population_size)
+        candidates = []
+        for p in proposals:
+            traj = np.clip(np.asarray(p.trajectory, np.float64), self.low, self.high)
+            params = None if p.params is None else np.asarray(p.params, np.float64).copy()
+            traj.setflags(write=False)
+            cand = Candidate(self._next_id, traj, self.generation, p.origin, params)
+            self._next_id += 1
+            self._pending[cand.id] = cand
+            candidates.append(cand)
+        return candidates
+
+    def tell(
+        self,
+        candidates: Iterable[Candidate | int],
+        rewards: Iterable[float],
+        infos: Sequence[dict[str, Any] | None] | None = None,
+        *,
+        failed: Iterable[bool] | None = None,
+    ) -> None:
+        """Report rewards (higher is better) for asked candidates (objects or ids).
+
+        ``failed`` marks rollouts that produced no reward (a crashed simulator, say): they count
+        toward the budget, rank worst and are never trained on. Their reward may be anything,
+        NaN included. Without the mark, a NaN or inf reward raises ``ValueError``.
+        """
+        ids = [c.id if isinstance(c, Candidate) else c for c in candidates]
+        rewards = [float(r) for r in rewards]
+        if len(ids) != len(rewards):
+            raise ValueError(f"got {len(ids)} candidates but {len(rewards)} rewards")
+        failed_mask = [False] * len(ids) if failed is None else [bool(f) for f in failed]
+        if len(failed_mask) != len(ids):
+            raise ValueError(f"got {len(ids)} candidates but {len(failed_mask)} failed flags")
+        if infos is not None and len(infos) != len(ids):
+            raise ValueError(f"got {len(ids)} candidates but {len(infos)} infos")
+        if len(set(ids)) != len(ids):
+            raise ValueError("the same candidate id appears more than once in one tell")
+        for i, (cid, r, f) in enumerate(zip(ids, rewards, failed_mask, strict=True)):
+            if not isinstance(cid, (int, np.integer)) or isinstance(cid, bool):
+                raise TypeError(f"candidates must be Candidate objects or int ids, got {cid!r}")
+            if cid not in self._pending:
+                state = "already told" if 0 <= cid < self._next_id else "never asked"
+                raise KeyError(f"candidate id {cid} was {state}")
+            if not f and not math.isfinite(r):
+                raise ValueError(
+                    f"reward {i} (candidate {cid}) is {r}; mark it failed=True if the rollout failed"
+                )
+        for i, (cid, r, f) in enumerate(zip(ids, rewards, failed_mask, strict=True)):
+            cand = self._pending.pop(cid)
+            reward = -math.inf if f else r
+            info = None if infos is None else infos[i]
+            self._told.append(Evaluation(cand, reward, f, info))
+            self.evaluations += 1
+            if reward > self._best_reward:
+                self._best_reward = reward
+                self._best_trajectory = np.array(cand.trajectory)
+        if not self._pending_in(self.generation):
+            self._complete_generation()
+
+    def _pending_in(self, generation: int) -> bool:
+        return any(c.generation == generation for c in self._pending.values())
+
+    def _complete_generation(self) -> None:
+        if not self._told:
+            return
+        batch, self._told = self._told, []
+        self._update(batch)
+        self.generation += 1
+
+    # ------------------------------------------------------------------ results
+    def stop(self) -> dict[str, Any]:
+        """The stop criteria that fired, by name (empty while running)."""
+        c, out = self.config, {}
+        if c.max_evaluations is not None and self.evaluations >= c.max_evaluations:
+            out["max_evaluations"] = c.max_evaluations
+        if c.max_generations is not None and self.generation >= c.max_generations:
+            out["max_generations"] = c.max_generations
+        if c.target_reward is not None and self._best_reward >= c.target_reward:
+            out["target_reward"] = c.target_reward
+        return out
+
+    @property
+    def result(self) -> OptimizeResult:
+        best = None if self._best_trajectory is None else self._best_trajectory.copy()
+        return OptimizeResult(best, self._best_reward, self.evaluations, self.generation)
+
+    @property
+    def pending(self) -> list[Candidate]:
+        """Candidates asked but not yet told, oldest first."""
+        return list(self._pending.values())
+
+    # ------------------------------------------------------------------ hooks
+    @abc.abstractmethod
+    def _propose(self, n: int) -> list[Proposal]:
+        """``n`` proposals for generation ``self.generation``."""
+
+    @abc.abstractmethod
+    def _update(self, batch: list[Evaluation]) -> None:
+        """Learn from the evaluations of a completed generation (and late ones)."""
+
+    def _algo_state(self) -> dict[str, Any]:
+        return {}
+
+    def _load_algo_state(self, state: dict[str, Any]) -> None:
+        del state
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue exactly: plain Python values, numpy arrays, tensors."""
+        return {
+            "format": checkpoint.FORMAT,
+            "package_version": checkpoint.package_version(),
+            "algorithm": self.algorithm,
+            "config": self.config.to_dict(),
+            "shape": [self.horizon, self.dim],
+            "seed": self.seed,
+            "initial_trajectories": self.initial_trajectories,
+            "bounds": [self.low, self.high],
+            "generation": self.generation,
+            "evaluations": self.evaluations,
+            "next_id": self._next_id,
+            "pending": [_candidate_state(c) for c in self._pending.values()],
+            "told": [
+                {**_candidate_state(e.candidate), "reward": e.reward, "failed": e.failed}
+                for e in self._told
+            ],
+            "best_reward": self._best_reward,
+            "best_trajectory": self._best_trajectory,
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": self.torch_rng.get_state(),
+            "algo": self._algo_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`state_dict` returned; refuses another algorithm or shape."""
+        checkpoint.check_compatible(state, self.algorithm, (self.horizon, self.dim))
+        self.config = self.config_class.from_overrides(None, **state["config"])
+        self.seed = state["seed"]
+        self.initial_trajectories = np.asarray(state["initial_trajectories"], np.float64)
+        self.low, self.high = (np.asarray(b, np.float64) for b in state["bounds"])
+        self.generation = int(state["generation"])
+        self.evaluations = int(state["evaluations"])
+        self._next_id = int(state["next_id"])
+        self._pending = {}
+        for s in state["pending"]:
+            cand = _candidate_from_state(s)
+            self._pending[cand.id] = cand
+        self._told = [
+            Evaluation(_candidate_from_state(s), float(s["reward"]), bool(s["failed"]))
+            for s in state["told"]
+        ]
+        self._best_reward = float(state["best_reward"])
+        best = state["best_trajectory"]
+        self._best_trajectory = None if best is None else np.asarray(best, np.float64)
+        self.rng = np.random.default_rng()
+        self.rng.bit_generator.state = state["rng"]
+        self.torch_rng.set_state(torch.as_tensor(state["torch_rng"], dtype=torch.uint8))
+        self._load_algo_state(state["algo"])
+
+    def save(self, path: str | Any) -> None:
+        """Write :meth:`state_dict` to ``path`` atomically; the file holds no pickled code."""
+        checkpoint.save(self.state_dict(), path)
+
+    @classmethod
+    def load(cls, path: str | Any) -> BaseOptimizer:
+        """An optimizer restored from a file written by :meth:`save`."""
+        state = checkpoint.load(path)
+        checkpoint.check_compatible(state, cls.algorithm, None, path=path)
+        opt = cls(
+            state["initial_trajectories"],
+            seed=state["seed"],
+            bounds=tuple(state["bounds"]),
+            **state["config"],
+        )
+        opt.load_state_dict(state)
+        return opt
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(T={self.horizon}, d={self.dim}, generation={self.generation}, "
+            f"evaluations={self.evaluations}, best_reward={self._best_reward:.4g})"
+        )
+
+
+def _candidate_state(c: Candidate) -> dict[str, Any]:
+    return {
+        "id": c.id,
+        "trajectory": np.asarray(c.trajectory),
+        "generation": c.generation,
+        "origin": c.origin,
+        "params": c.params,
+    }
+
+
+def _candidate_from_state(s: dict[str, Any]) -> Candidate:
+    traj = np.array(s["trajectory"], dtype=np.float64)
+    traj.setflags(write=False)
+    params = None if s["params"] is None else np.asarray(s["params"], np.float64)
+    return Candidate(int(s["id"]), traj, int(s["generation"]), str(s["origin"]), params)
+
