@@ -8,7 +8,7 @@ from __future__ import annotations
 from rcnmp_opt import envs as envs  # registers the environments
 from rcnmp_opt.base import BaseOptimizer, Candidate, OptimizeResult
 from rcnmp_opt.checkpoint import CheckpointError
-
+from rcnmp_opt.optimizer import RCNMPConfig, RCNMPOptimizer
 from rcnmp_opt.rollout import RolloutResult, rollout
 
 __all__ = [
@@ -16,8 +16,8 @@ __all__ = [
     "Candidate",
     "CheckpointError",
     "OptimizeResult",
-
-
+    "RCNMPConfig",
+    "RCNMPOptimizer",
     "RolloutResult",
     "rollout",
 ]

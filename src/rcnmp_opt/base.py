@@ -279,7 +279,8 @@ class BaseOptimizer(abc.ABC):
                 raise KeyError(f"candidate id {cid} was {state}")
             if not f and not math.isfinite(r):
                 raise ValueError(
-                    f"reward {i} (candidate {cid}) is {r}; mark it failed=True if the rollout failed"
+                    f"reward {i} (candidate {cid}) is {r}; "
+                    "pass failed=[...] marking it if the rollout failed"
                 )
         for i, (cid, r, f) in enumerate(zip(ids, rewards, failed_mask, strict=True)):
             cand = self._pending.pop(cid)
@@ -433,4 +434,3 @@ def _candidate_from_state(s: dict[str, Any]) -> Candidate:
     traj.setflags(write=False)
     params = None if s["params"] is None else np.asarray(s["params"], np.float64)
     return Candidate(int(s["id"]), traj, int(s["generation"]), str(s["origin"]), params)
-

@@ -27,5 +27,5 @@ def rollout(env: Any, trajectory: np.ndarray, *, seed: int | None = None) -> Rol
     -8.12
     """
     env.reset(seed=seed)
-    _, reward, terminated, truncated, info = env.step(np.asarray(trajectory, dtype=np.float64))
+    _, reward, _, _, info = env.step(np.asarray(trajectory, dtype=np.float64))
     return RolloutResult(float(reward), bool(info.get("success", False)), dict(info))

@@ -1,0 +1,117 @@
+"""ViaPoints: pass a trajectory through randomly drawn via points (DESIGN 2.1, paper IV.B)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from rcnmp_opt.controller import PDController
+from rcnmp_opt.envs._base import EpisodicTrajectoryEnv
+
+__all__ = ["ViaPointsEnv"]
+
+
+class ViaPointsEnv(EpisodicTrajectoryEnv):
+    """Generate a trajectory that passes through ``n_points`` random via points.
+
+    Each ``reset`` draws, with ``self.np_random``, ``n_points`` via points: a time index ``k``
+    uniform in ``{0, ..., T-1}`` and a value uniform in ``[0, 1)`` per dimension. Some draws are
+    infeasible for smooth trajectories (two points at nearly the same time with very different
+    values), as the paper notes; they are not filtered out.
+
+    Args:
+        n_points: number of via points (the paper uses 2 to 5), >= 1.
+        dim: task-space dimension ``d``, >= 1.
+        horizon: number of time points ``T``, >= 2.
+        controller: None (default, as in the paper): the trajectory is scored as given; or a
+            :class:`~rcnmp_opt.controller.PDController` that executes it from its first to its
+            last point, and the executed path is scored.
+        success_threshold: an episode succeeds when the mean distance per via point is at most
+            this (task units; default 0.01, one hundredth of the value range).
+        action_bound: the action box is ``[-action_bound, 1 + action_bound]`` per coordinate
+            (default 1.0, i.e. ``[-1, 2]``, wide around the value range ``[0, 1)``).
+        render_mode: None (no rendering).
+
+    Spaces:
+        action: ``Box(-action_bound, 1 + action_bound, shape=(T, d), float64)``.
+        observation: the via points flattened, shape ``(n_points * (1 + d),)``: per point the
+            time index (as a float in ``[0, T-1]``) then its ``d`` values in ``[0, 1]``.
+
+    Reward: minus the sum over via points of the Euclidean distance between the (executed)
+    trajectory at time ``k_i`` and point ``i``. The paper reports ``-reward / n_points``.
+
+    ``reset`` info: ``via_points`` ``(n_points, 1 + d)`` (time index, then values),
+    ``initial_trajectory`` zeros ``(T, d)``. ``step`` info: ``executed`` ``(T, d)``, ``errors``
+    ``(n_points,)``, ``mean_error``, ``success``, ``reward_distance`` (the reward's only term),
+    ``clipped``.
+
+    >>> env = ViaPointsEnv(n_points=3)
+    >>> obs, info = env.reset(seed=0)
+    >>> obs.shape, info["via_points"].shape
+    ((6,), (3, 2))
+    >>> _, reward, terminated, _, info = env.step(info["initial_trajectory"])
+    >>> bool(np.isclose(reward, -info["errors"].sum())), terminated
+    (True, True)
+
+    Version history:
+        - v0: first version (paper IV.B; no controller, values in [0, 1)).
+    """
+
+    def __init__(
+        self,
+        n_points: int = 3,
+        dim: int = 1,
+        horizon: int = 200,
+        controller: PDController | None = None,
+        success_threshold: float = 0.01,
+        action_bound: float = 1.0,
+        render_mode: str | None = None,
+    ) -> None:
+        if int(n_points) != n_points or n_points < 1:
+            raise ValueError(f"n_points must be an integer >= 1, got {n_points!r}")
+        if not success_threshold >= 0:
+            raise ValueError(f"success_threshold must be >= 0, got {success_threshold!r}")
+        if not (np.isfinite(action_bound) and action_bound >= 0):
+            raise ValueError(f"action_bound must be finite and >= 0, got {action_bound!r}")
+        if controller is not None and not isinstance(controller, PDController):
+            raise ValueError(f"controller must be None or a PDController, got {controller!r}")
+        super().__init__(
+            horizon=horizon,
+            dim=dim,
+            low=-float(action_bound),
+            high=1.0 + float(action_bound),
+            render_mode=render_mode,
+        )
+        self.n_points = int(n_points)
+        self.controller = controller
+        self.success_threshold = float(success_threshold)
+        high = np.tile(np.r_[self.horizon - 1.0, np.ones(self.dim)], self.n_points)
+        self.observation_space = spaces.Box(low=np.zeros_like(high), high=high, dtype=np.float64)
+        self._via_points = np.zeros((self.n_points, 1 + self.dim))
+
+    def _reset_task(self, options: dict[str, Any] | None) -> tuple[np.ndarray, dict[str, Any]]:
+        k = self.np_random.integers(0, self.horizon, size=self.n_points)
+        values = self.np_random.random((self.n_points, self.dim))
+        self._via_points = np.column_stack([k.astype(np.float64), values])
+        info = {
+            "via_points": self._via_points.copy(),
+            "initial_trajectory": np.zeros((self.horizon, self.dim)),
+        }
+        return self._via_points.ravel(), info
+
+    def _execute(self, trajectory: np.ndarray) -> tuple[float, dict[str, Any]]:
+        executed = trajectory if self.controller is None else self.controller.execute(trajectory)
+        k = self._via_points[:, 0].astype(np.intp)
+        errors = np.linalg.norm(executed[k] - self._via_points[:, 1:], axis=-1)
+        reward = -float(errors.sum())
+        mean_error = float(errors.mean())
+        info = {
+            "executed": np.array(executed, dtype=np.float64),
+            "errors": errors,
+            "mean_error": mean_error,
+            "success": bool(mean_error <= self.success_threshold),
+            "reward_distance": reward,
+        }
+        return reward, info

@@ -1,0 +1,425 @@
+"""``RCNMPOptimizer``: the RC-NMP method of the paper (section III) as an ask/tell optimizer.
+
+One generation (DESIGN section 3):
+
+1. train (warm-started) the :class:`~rcnmp_opt.model.RCNMP` on the replay buffer;
+2. sample latents and decode trajectories conditioned on the best reward seen so far;
+3. crossover: pairs of latents blended in time (child A|B and its mirror B|A);
+4. mutation: smoothed Gaussian noise in task space on every child;
+5. the caller executes and scores them (``tell``);
+6. the scored trajectories enter the replay buffer under its retention policy.
+
+Rewards are normalized for the network: the buffer's rewards are mapped affinely onto ``[0, 1]``
+(worst kept reward to 0, best to 1) each generation, so the condition "best reward so far" is
+always 1.0 and the network never sees the raw scale of the task's reward.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from rcnmp_opt.base import BaseConfig, BaseOptimizer, Evaluation, Proposal
+from rcnmp_opt.model import RCNMP, init_weights, sample_batch
+from rcnmp_opt.operators import crossover_latents, draw_cuts, smooth_noise
+from rcnmp_opt.replay import ReplayBuffer
+
+__all__ = ["RCNMPConfig", "RCNMPOptimizer"]
+
+
+@dataclass(frozen=True)
+class RCNMPConfig(BaseConfig):
+    """Every setting of RC-NMP. Defaults: the paper's bottle-passing settings (DESIGN section 3).
+
+    >>> RCNMPConfig().latent_dim, RCNMPConfig.via_points().latent_dim
+    (16, 4)
+    """
+
+    population_size: int = 40
+    """Candidates per generation: sampled ones plus crossover children (paper: 20 + 20)."""
+    crossover_fraction: float = 0.5
+    """Share of the population made by crossover (rounded down to an even number)."""
+
+    # --- model -----------------------------------------------------------------------------
+    latent_dim: int = 16
+    """Size of the latent ``z``."""
+    encoder_layers: tuple[int, ...] = (128, 128, 64, 32, 16)
+    """Hidden sizes of the shared observation encoder."""
+    decoder_layers: tuple[int, ...] = (128, 128, 64, 32)
+    """Hidden sizes of the decoder."""
+    std_floor: float = 1e-3
+    """Floor on the decoder's standard deviation (trajectory units)."""
+    beta: float = 0.01
+    """Weight of the KL term of the loss (paper eq. 2)."""
+
+    # --- training ------------------------------------------------------------------------------
+    obs_max: int = 5
+    """Most observation points per training sample (at least one)."""
+    n_targets: int = 32
+    """Target points per training sample (the horizon or more: every time point)."""
+    batch_size: int = 32
+    """Training samples per step."""
+    learning_rate: float = 1e-3
+    """Adam step size. The original used 1e-4 with one sample per step; mini-batches allow more."""
+    train_steps_first: int = 400
+    """Training steps after the first generation (from scratch)."""
+    train_steps: int = 200
+    """Training steps after every later generation (warm start)."""
+    normalize_trajectories: Literal["none", "mean", "best"] = "mean"
+    """What the network models: raw trajectories (``"none"``), or deviations from the buffer's
+    per-time mean (``"mean"``) or from its best trajectory (``"best"``), divided by their spread."""
+    normalize_floor: float = 0.01
+    """Smallest spread used by that normalization (trajectory units)."""
+    device: str = "cpu"
+    """Torch device: ``"cpu"``, ``"cuda"`` or ``"auto"`` (CUDA when available)."""
+
+    # --- population ---------------------------------------------------------------------------
+    latent_sampling: Literal["prior", "posterior"] = "prior"
+    """``"prior"``: ``z ~ N(0, v I)``; ``"posterior"``: around the encoding of the best
+    trajectory, ``z ~ N(mu, var + posterior_variance_add)``."""
+    prior_variance_max: float = 10.0
+    """Prior sampling variance ``v = min(generation + 1, prior_variance_max)`` (paper: 10)."""
+    posterior_variance_add: float = 14.0
+    """Variance added to the posterior's when sampling around it (via-point setting: 14)."""
+    crossover: bool = True
+    """Ablation switch: without it every candidate is a decoded sample (paper Fig. 4)."""
+    crossover_range: tuple[float, float] = (0.05, 0.75)
+    """Cut time drawn uniformly in this range of normalized time (paper: [10, 150) of 200)."""
+    mutation: bool = True
+    """Ablation switch: without it candidates are decoded as they are (paper Fig. 4)."""
+    mutation_sigma: float = 0.1
+    """Standard deviation of the mutation's noise knots at generation 0 (trajectory units)."""
+    mutation_decay: float = 0.002
+    """Linear decay of the noise per generation: ``max(min, sigma - decay * generation)``."""
+    mutation_min: float = 0.01
+    """Smallest mutation noise."""
+    mutation_knots: int = 20
+    """Noise knots spread over the horizon (paper: 20)."""
+    mutation_degree: int = 5
+    """Spline degree of the noise (paper: 5 for the bottle task, 3 for via points)."""
+    initial_noise: float | None = None
+    """Noise of the first population's variants of the initial trajectories (None: the
+    generation-0 mutation noise)."""
+
+    # --- replay buffer -------------------------------------------------------------------------
+    replay_keep_last: int = 10
+    """Entries of the buffer kept each generation (the most recent ones)."""
+    replay_keep_best: int = 1
+    """Best new trajectories added each generation."""
+    replay_keep_random: int | None = 2
+    """Other new trajectories added at random each generation (None: all of them)."""
+    replay_capacity: int = 1000
+    """Hard bound on the buffer size."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("latent_dim", "obs_max", "n_targets", "batch_size", "mutation_knots"):
+            _positive_int(self, name)
+        for name in ("train_steps", "train_steps_first", "replay_keep_last", "replay_keep_best"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+        if self.replay_keep_random is not None and self.replay_keep_random < 0:
+            raise ValueError(
+                f"replay_keep_random must be >= 0 or None, got {self.replay_keep_random}"
+            )
+        _positive_int(self, "replay_capacity")
+        object.__setattr__(self, "encoder_layers", tuple(int(x) for x in self.encoder_layers))
+        object.__setattr__(self, "decoder_layers", tuple(int(x) for x in self.decoder_layers))
+        object.__setattr__(self, "crossover_range", tuple(float(x) for x in self.crossover_range))
+        if (
+            not self.encoder_layers
+            or not self.decoder_layers
+            or min(self.encoder_layers + self.decoder_layers) < 1
+        ):
+            raise ValueError("encoder_layers and decoder_layers must be non-empty positive sizes")
+        lo, hi = self.crossover_range
+        if len(self.crossover_range) != 2 or not 0.0 < lo < hi < 1.0:
+            raise ValueError(f"crossover_range must satisfy 0 < low < high < 1, got {(lo, hi)}")
+        if not 0.0 <= self.crossover_fraction <= 1.0:
+            raise ValueError(f"crossover_fraction must be in [0, 1], got {self.crossover_fraction}")
+        for name in ("beta", "mutation_sigma", "mutation_decay", "mutation_min"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)!r}")
+        for name in ("learning_rate", "std_floor", "prior_variance_max"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+        if self.posterior_variance_add < 0:
+            raise ValueError("posterior_variance_add must be non-negative")
+        if self.initial_noise is not None and not self.initial_noise >= 0:
+            raise ValueError(f"initial_noise must be non-negative, got {self.initial_noise!r}")
+        if self.latent_sampling not in ("prior", "posterior"):
+            raise ValueError(
+                f"latent_sampling must be 'prior' or 'posterior', got {self.latent_sampling!r}"
+            )
+        if not 1 <= self.mutation_degree < self.mutation_knots:
+            raise ValueError("mutation_degree must be in [1, mutation_knots - 1]")
+        if self.device not in ("cpu", "cuda", "auto") and not self.device.startswith("cuda:"):
+            raise ValueError(f"device must be 'cpu', 'cuda[:N]' or 'auto', got {self.device!r}")
+
+    @classmethod
+    def bottle(cls, **overrides: Any) -> RCNMPConfig:
+        """The paper's bottle-passing settings (the defaults)."""
+        return cls.from_overrides(None, **overrides)
+
+    @classmethod
+    def via_points(cls, **overrides: Any) -> RCNMPConfig:
+        """The paper's via-point settings (DESIGN section 3, via-points column)."""
+        preset: dict[str, Any] = dict(
+            population_size=20,
+            latent_dim=4,
+            encoder_layers=(128, 64, 32, 16, 8, 4),
+            decoder_layers=(128, 128),
+            beta=1.0,
+            crossover_range=(0.2, 0.8),
+            mutation_sigma=0.08,
+            mutation_decay=0.0,
+            mutation_min=0.08,
+            mutation_degree=3,
+            latent_sampling="posterior",
+            replay_keep_last=15,
+            replay_keep_random=None,
+        )
+        return cls.from_overrides(None, **{**preset, **overrides})
+
+    def mutation_scale(self, generation: int) -> float:
+        """The mutation's noise at ``generation`` (bottle setting: decays linearly to a floor)."""
+        return max(self.mutation_min, self.mutation_sigma - self.mutation_decay * generation)
+
+
+def _arrays(evaluations: list[Evaluation]) -> tuple[np.ndarray, np.ndarray]:
+    trajs = np.stack([e.candidate.trajectory for e in evaluations])
+    return trajs, np.array([e.reward for e in evaluations])
+
+
+def _positive_int(config: Any, name: str) -> None:
+    value = getattr(config, name)
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+class RCNMPOptimizer(BaseOptimizer):
+    """Reward-Conditioned Neural Movement Primitives as an ask/tell optimizer (maximizes reward).
+
+    Args:
+        initial_trajectories: one trajectory (T, d) or demonstrations (n, T, d).
+        seed: seeds the optimizer's own numpy and torch generators.
+        config: an :class:`RCNMPConfig` (default: the paper's bottle settings).
+        bounds: ``(low, high)`` broadcastable to (T, d); candidates are clipped to them.
+        **overrides: fields of the config to change; unknown names raise ``TypeError``.
+
+    >>> import numpy as np
+    >>> target = np.sin(np.linspace(0, 3, 50))[:, None]
+    >>> opt = RCNMPOptimizer(np.zeros((50, 1)), seed=0, population_size=10, train_steps=20,
+    ...                      train_steps_first=20, encoder_layers=(32,), decoder_layers=(32,),
+    ...                      max_generations=3)
+    >>> while not opt.stop():
+    ...     cands = opt.ask()
+    ...     opt.tell(cands, [-np.abs(c.trajectory - target).mean() for c in cands])
+    >>> opt.result.generations, opt.result.evaluations
+    (3, 30)
+    """
+
+    algorithm = "rcnmp"
+    config_class = RCNMPConfig
+    config: RCNMPConfig
+
+    def __init__(
+        self,
+        initial_trajectories: Any,
+        *,
+        seed: int | None = None,
+        config: RCNMPConfig | None = None,
+        bounds: tuple[Any, Any] | None = None,
+        **overrides: Any,
+    ) -> None:
+        super().__init__(initial_trajectories, seed=seed, config=config, bounds=bounds, **overrides)
+        c = self.config
+        self.device = torch.device(
+            ("cuda" if torch.cuda.is_available() else "cpu") if c.device == "auto" else c.device
+        )
+        with torch.device("meta"):  # built without touching torch's global random state
+            model = RCNMP(self.dim, c.latent_dim, c.encoder_layers, c.decoder_layers, c.std_floor)
+        self.model = model.to_empty(device="cpu")
+        init_weights(self.model, self.torch_rng)
+        self.model.to(self.device)
+        self._adam = torch.optim.Adam(self.model.parameters(), lr=c.learning_rate)
+        self.buffer = ReplayBuffer(
+            self.horizon,
+            self.dim,
+            keep_last=c.replay_keep_last,
+            keep_best=c.replay_keep_best,
+            keep_random=c.replay_keep_random,
+            capacity=c.replay_capacity,
+        )
+        self.times = torch.linspace(0.0, 1.0, self.horizon, dtype=torch.float32)
+        self.last_loss: dict[str, float] = {}
+        self._trained_steps = 0
+
+    @classmethod
+    def _env_overrides(cls, env: Any, overrides: dict[str, Any]) -> dict[str, Any]:
+        spec = getattr(env, "spec", None)
+        if spec is not None and "ViaPoints" in str(spec.id) and "config" not in overrides:
+            return {"config": RCNMPConfig.via_points(), **overrides}
+        return overrides
+
+    # ------------------------------------------------------------------ ask
+    def _propose(self, n: int) -> list[Proposal]:
+        c = self.config
+        if self.generation == 0 or len(self.buffer) == 0:
+            return self._initial_population(n)
+        n_cross = int(n * c.crossover_fraction) // 2 * 2 if c.crossover and n >= 2 else 0
+        n_sample = n - n_cross
+        with torch.no_grad():
+            z = self._sample_latents(n_sample + n_cross)
+            cond = torch.ones(len(z), 1, device=self.device)  # best reward so far, normalized
+            mean, _ = self.model.decode(z[:n_sample], self.times.to(self.device), cond[:n_sample])
+            trajs = [self._denormalize(mean)]
+            origins = ["sample"] * n_sample
+            if n_cross:
+                m = n_cross // 2
+                lo, hi = (max(1, round(f * self.horizon)) for f in c.crossover_range)
+                cuts = draw_cuts(self.rng, m, lo, max(hi, lo + 1))
+                zc = z[n_sample:]
+                z_time = crossover_latents(zc[:m], zc[m:], cuts, self.horizon)  # (2m, T, L)
+                child, _ = self.model.decode(z_time, self.times.to(self.device), cond[n_sample:])
+                trajs.append(self._denormalize(child))
+                origins += ["crossover"] * n_cross
+        out = np.concatenate(trajs)
+        if c.mutation:
+            out = out + self._noise(len(out), c.mutation_scale(self.generation))
+            origins = [o + "+mutation" for o in origins]
+        return [Proposal(t, o) for t, o in zip(out, origins, strict=True)]
+
+    def _initial_population(self, n: int) -> list[Proposal]:
+        init = self.initial_trajectories
+        c = self.config
+        k = min(n, len(init))
+        sigma = c.mutation_scale(0) if c.initial_noise is None else c.initial_noise
+        props = [Proposal(init[i], "init") for i in range(k)]
+        if n > k:
+            base = init[np.arange(n - k) % len(init)]
+            noisy = base + self._noise(n - k, sigma)
+            props += [Proposal(t, "init+mutation") for t in noisy]
+        return props
+
+    def _noise(self, n: int, sigma: float) -> np.ndarray:
+        c = self.config
+        return smooth_noise(
+            self.rng,
+            n,
+            self.horizon,
+            self.dim,
+            sigma,
+            n_knots=c.mutation_knots,
+            degree=c.mutation_degree,
+        )
+
+    def _sample_latents(self, n: int) -> torch.Tensor:
+        c = self.config
+        eps = torch.randn((n, c.latent_dim), generator=self.torch_rng).to(self.device)
+        if c.latent_sampling == "prior":
+            var = min(self.generation + 1.0, c.prior_variance_max)  # paper: N(0, min(g+1, 10) I)
+            return eps * var**0.5
+        best = self.buffer.trajectories[self.buffer.best_index()]
+        idx = torch.randint(self.horizon, (c.obs_max,), generator=self.torch_rng)
+        obs_y = self._normalize(best[idx.numpy()], idx.numpy())[None].to(self.device)
+        obs_t = self.times[idx][None, :, None].to(self.device)
+        mu, logvar = self.model.encode(obs_t, obs_y, torch.ones(1, 1, device=self.device))
+        return mu + (logvar.exp() + c.posterior_variance_add).sqrt() * eps
+
+    # ------------------------------------------------------------------ tell
+    def _update(self, batch: list[Evaluation]) -> None:
+        ok = [e for e in batch if not e.failed]  # failed rollouts are never trained on
+        if len(self.buffer) == 0:  # the demonstrations always enter the buffer (paper III, I)
+            demos = [e for e in ok if e.candidate.origin == "init"]
+            if demos:
+                self.buffer.add(*_arrays(demos))
+            ok = [e for e in ok if e.candidate.origin != "init"]
+        if ok:
+            self.buffer.add_generation(*_arrays(ok), self.rng)
+        if len(self.buffer) == 0:
+            return
+        c = self.config
+        self._train(c.train_steps_first if self._trained_steps == 0 else c.train_steps)
+
+    def normalized_rewards(self) -> np.ndarray:
+        """The buffer's rewards mapped onto ``[0, 1]`` (best 1); all ones if they are equal."""
+        r = self.buffer.rewards
+        span = r.max() - r.min()
+        return np.ones_like(r) if span <= 0 else (r - r.min()) / span
+
+    def _fit_normalizer(self) -> None:
+        """Per-time mean and per-dimension scale of the buffer: the network models deviations
+        from the buffer's mean trajectory in units of their spread (standard NP practice)."""
+        trajs = self.buffer.trajectories
+        if self.config.normalize_trajectories == "best":
+            self._y_mean = trajs[self.buffer.best_index()]  # (T, d)
+        else:
+            self._y_mean = trajs.mean(axis=0)  # (T, d)
+        spread = np.sqrt(((trajs - self._y_mean) ** 2).mean(axis=(0, 1)))  # (d,)
+        self._y_scale = np.maximum(spread, self.config.normalize_floor)
+
+    def _normalize(self, y: np.ndarray, time_index: np.ndarray) -> torch.Tensor:
+        """Values ``y`` (n, d) at ``time_index`` (n,) in the network's units."""
+        if self.config.normalize_trajectories != "none":
+            y = (y - self._y_mean[time_index]) / self._y_scale
+        return torch.as_tensor(y, dtype=torch.float32)
+
+    def _denormalize(self, y: torch.Tensor) -> np.ndarray:
+        out = y.double().cpu().numpy()
+        if self.config.normalize_trajectories != "none":
+            out = out * self._y_scale + self._y_mean
+        return out
+
+    def _train(self, steps: int) -> None:
+        c = self.config
+        trajs_np = self.buffer.trajectories
+        if c.normalize_trajectories != "none":
+            self._fit_normalizer()
+            trajs_np = (trajs_np - self._y_mean) / self._y_scale
+        trajs = torch.as_tensor(trajs_np, dtype=torch.float32)
+        rewards = torch.as_tensor(self.normalized_rewards(), dtype=torch.float32)
+        self.model.train()
+        total = nll = kl = torch.zeros(())
+        for _ in range(steps):
+            b = sample_batch(trajs, rewards, c.batch_size, c.obs_max, c.n_targets, self.torch_rng)
+            b = type(b)(*(x.to(self.device) for x in b))
+            total, nll, kl = self.model.loss(b, c.beta, self._device_generator())
+            self._adam.zero_grad(set_to_none=True)
+            total.backward()
+            self._adam.step()
+        self.model.eval()
+        self._trained_steps += steps
+        self.last_loss = {"loss": total.item(), "nll": nll.item(), "kl": kl.item()}
+
+    def _device_generator(self) -> torch.Generator | None:
+        return self.torch_rng if self.device.type == "cpu" else None
+
+    # ------------------------------------------------------------------ state
+    def _algo_state(self) -> dict[str, Any]:
+        adam = self._adam.state_dict()
+        return {
+            "model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
+            "adam_state": {str(k): v for k, v in adam["state"].items()},
+            "adam_groups": adam["param_groups"],
+            "buffer": self.buffer.state_dict(),
+            "trained_steps": self._trained_steps,
+            "last_loss": self.last_loss,
+        }
+
+    def _load_algo_state(self, state: dict[str, Any]) -> None:
+        self.model.load_state_dict(state["model"])
+        self.model.to(self.device)
+        self._adam.load_state_dict(
+            {
+                "state": {int(k): v for k, v in state["adam_state"].items()},
+                "param_groups": state["adam_groups"],
+            }
+        )
+        self.buffer.load_state_dict(state["buffer"])
+        self._trained_steps = int(state["trained_steps"])
+        self.last_loss = dict(state["last_loss"])
