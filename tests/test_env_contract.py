@@ -8,6 +8,7 @@ accepted. Under :class:`BasisAction` (a [-1, 1] float32 weight vector) it emits 
 from __future__ import annotations
 
 import importlib
+import os
 import re
 import warnings
 
@@ -54,11 +55,28 @@ def test_registered_ids() -> None:
     } <= set(ENV_IDS)
 
 
+def _skip_render_check(env: gym.Env) -> bool:
+    """Gymnasium's checker renders every declared mode; ``"human"`` needs a display."""
+    return "human" in env.metadata.get("render_modes", []) and not os.environ.get("DISPLAY")
+
+
 def test_gymnasium_check_env_without_warnings(env_id: str) -> None:
     env = gym.make(env_id)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        gym_check_env(env.unwrapped)
+        gym_check_env(env.unwrapped, skip_render_check=_skip_render_check(env))
+    env.close()
+
+
+def test_rgb_array_render_without_warnings(env_id: str) -> None:
+    if "rgb_array" not in gym.make(env_id).metadata.get("render_modes", []):
+        pytest.skip(f"{env_id} has no rgb_array render mode")
+    env = gym.make(env_id, render_mode="rgb_array")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env.reset(seed=0)
+        frame = env.render()
+    assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
     env.close()
 
 
@@ -81,7 +99,7 @@ def test_sb3_and_gymnasium_check_env_under_basis_action(env_id: str) -> None:
         sb3_check_env(env)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        gym_check_env(env)
+        gym_check_env(env, skip_render_check=_skip_render_check(env))
     # The only complaint is that a wrapper is being checked, which is the point here.
     assert [
         str(w.message) for w in caught if "different from the unwrapped" not in str(w.message)
