@@ -16,6 +16,8 @@ always 1.0 and the network never sees the raw scale of the task's reward.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -73,6 +75,10 @@ class RCNMPConfig(BaseConfig):
     per-time mean (``"mean"``) or from its best trajectory (``"best"``), divided by their spread."""
     normalize_floor: float = 0.01
     """Smallest spread used by that normalization (trajectory units)."""
+    num_threads: int | None = 1
+    """Torch intra-op threads while training and decoding (restored afterwards); None leaves
+    torch's setting alone. These networks are small: on 2 shared cores one thread was 3x faster
+    than two under load (``benchmarks/bench_optimizer.py``)."""
     device: str = "cpu"
     """Torch device: ``"cpu"``, ``"cuda"`` or ``"auto"`` (CUDA when available)."""
 
@@ -157,6 +163,8 @@ class RCNMPConfig(BaseConfig):
             )
         if not 1 <= self.mutation_degree < self.mutation_knots:
             raise ValueError("mutation_degree must be in [1, mutation_knots - 1]")
+        if self.num_threads is not None:
+            _positive_int(self, "num_threads")
         if self.device not in ("cpu", "cuda", "auto") and not self.device.startswith("cuda:"):
             raise ValueError(f"device must be 'cpu', 'cuda[:N]' or 'auto', got {self.device!r}")
 
@@ -188,6 +196,20 @@ class RCNMPConfig(BaseConfig):
     def mutation_scale(self, generation: int) -> float:
         """The mutation's noise at ``generation`` (bottle setting: decays linearly to a floor)."""
         return max(self.mutation_min, self.mutation_sigma - self.mutation_decay * generation)
+
+
+@contextmanager
+def torch_threads(n: int | None) -> Iterator[None]:
+    """Run the block with ``n`` torch intra-op threads, then restore the previous setting."""
+    if n is None or n == torch.get_num_threads():
+        yield
+        return
+    previous = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def _arrays(evaluations: list[Evaluation]) -> tuple[np.ndarray, np.ndarray]:
@@ -268,6 +290,10 @@ class RCNMPOptimizer(BaseOptimizer):
 
     # ------------------------------------------------------------------ ask
     def _propose(self, n: int) -> list[Proposal]:
+        with torch_threads(self.config.num_threads):
+            return self._propose_generation(n)
+
+    def _propose_generation(self, n: int) -> list[Proposal]:
         c = self.config
         if self.generation == 0 or len(self.buffer) == 0:
             return self._initial_population(n)
@@ -293,6 +319,24 @@ class RCNMPOptimizer(BaseOptimizer):
             out = out + self._noise(len(out), c.mutation_scale(self.generation))
             origins = [o + "+mutation" for o in origins]
         return [Proposal(t, o) for t, o in zip(out, origins, strict=True)]
+
+    def sample(
+        self, n: int, *, reward: float = 1.0, variance: float | None = None
+    ) -> np.ndarray:
+        """Decode ``n`` trajectories, shape (n, T, d), from prior latents ``N(0, variance I)``
+        conditioned on a normalized ``reward`` (1.0: the best so far; see
+        :meth:`normalized_rewards`), without crossover or mutation. ``variance`` defaults to
+        the prior variance of the current generation. Needs a trained model (one ``tell``)."""
+        if self._trained_steps == 0:
+            raise RuntimeError("sample() needs a trained model: tell() a generation first")
+        if variance is None:
+            variance = min(self.generation + 1.0, self.config.prior_variance_max)
+        eps = torch.randn((n, self.config.latent_dim), generator=self.torch_rng)
+        with torch.no_grad(), torch_threads(self.config.num_threads):
+            z = (eps * float(variance) ** 0.5).to(self.device)
+            cond = torch.full((n, 1), float(reward), device=self.device)
+            mean, _ = self.model.decode(z, self.times.to(self.device), cond)
+        return self._denormalize(mean)
 
     def _initial_population(self, n: int) -> list[Proposal]:
         init = self.initial_trajectories
@@ -344,7 +388,8 @@ class RCNMPOptimizer(BaseOptimizer):
         if len(self.buffer) == 0:
             return
         c = self.config
-        self._train(c.train_steps_first if self._trained_steps == 0 else c.train_steps)
+        with torch_threads(c.num_threads):
+            self._train(c.train_steps_first if self._trained_steps == 0 else c.train_steps)
 
     def normalized_rewards(self) -> np.ndarray:
         """The buffer's rewards mapped onto ``[0, 1]`` (best 1); all ones if they are equal."""
@@ -421,5 +466,7 @@ class RCNMPOptimizer(BaseOptimizer):
             }
         )
         self.buffer.load_state_dict(state["buffer"])
+        if len(self.buffer):
+            self._fit_normalizer()  # derived from the buffer the model was last trained on
         self._trained_steps = int(state["trained_steps"])
         self.last_loss = dict(state["last_loss"])

@@ -1,0 +1,241 @@
+"""Reading run folders (written by :func:`rcnmp_opt.runner.optimize`) and summarizing them.
+
+>>> from rcnmp_opt.results import standard_error
+>>> round(standard_error([1.0, 2.0, 3.0]), 4)
+0.5774
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import statistics
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rcnmp_opt.runner import BEST_FILE, CONFIG_FILE, HISTORY_FILE, POPULATION_FILE, read_history
+
+__all__ = [
+    "SUMMARY_FIELDS",
+    "RunData",
+    "SummaryRow",
+    "best_curve",
+    "find_runs",
+    "is_run_dir",
+    "load_run",
+    "mean_curve",
+    "standard_error",
+    "summarize",
+    "write_summary_csv",
+    "write_summary_md",
+]
+
+
+@dataclass
+class RunData:
+    """One run folder's content.
+
+    Attributes:
+        path: the folder.
+        config: ``config.json``.
+        history: the rows of ``history.jsonl`` (a torn last line left out).
+        population: the arrays of ``population.npz`` (``trajectories`` (N, T, d), ``executed``
+            (N, T, d), ``rewards`` (N,), ``success`` (N,), ``failed`` (N,), ``ids``,
+            ``origins``, ``generation``), or None.
+        best: ``best.npy``, shape (T, d), or None.
+    """
+
+    path: Path
+    config: dict[str, Any]
+    history: list[dict[str, Any]]
+    population: dict[str, np.ndarray] | None
+    best: np.ndarray | None
+
+    @property
+    def env_id(self) -> str:
+        return str(self.config.get("env", {}).get("id"))
+
+    @property
+    def algorithm(self) -> str:
+        return str(self.config.get("algorithm"))
+
+    @property
+    def seed(self) -> int | None:
+        return self.config.get("seed")
+
+    @property
+    def evaluations(self) -> int:
+        return int(self.history[-1]["evaluations"]) if self.history else 0
+
+    @property
+    def best_reward(self) -> float:
+        value = self.history[-1]["best_reward"] if self.history else None
+        return -math.inf if value is None else float(value)
+
+    @property
+    def first_success(self) -> int | None:
+        return self.history[-1].get("first_success") if self.history else None
+
+
+def is_run_dir(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` holds a run (``config.json`` and ``history.jsonl``)."""
+    p = Path(path)
+    return (p / CONFIG_FILE).is_file() and (p / HISTORY_FILE).is_file()
+
+
+def find_runs(root: str | os.PathLike[str]) -> list[Path]:
+    """Every run folder at or below ``root``, sorted by path."""
+    root = Path(root)
+    if is_run_dir(root):
+        return [root]
+    return sorted(p.parent for p in root.rglob(CONFIG_FILE) if is_run_dir(p.parent))
+
+
+def load_run(path: str | os.PathLike[str]) -> RunData:
+    """Read a run folder; ``ValueError`` if it is not one."""
+    p = Path(path)
+    if not is_run_dir(p):
+        raise ValueError(f"{p} is not a run folder (no {CONFIG_FILE} and {HISTORY_FILE})")
+    config = json.loads((p / CONFIG_FILE).read_text())
+    history, _ = read_history(p / HISTORY_FILE)
+    population = None
+    if (p / POPULATION_FILE).is_file():
+        with np.load(p / POPULATION_FILE, allow_pickle=False) as z:
+            population = {k: z[k] for k in z.files}
+    best = np.load(p / BEST_FILE, allow_pickle=False) if (p / BEST_FILE).is_file() else None
+    return RunData(p, config, history, population, best)
+
+
+def standard_error(values: Sequence[float]) -> float:
+    """Standard error of the mean (sample standard deviation / sqrt(n)); NaN for n < 2."""
+    v = [float(x) for x in values]
+    return statistics.stdev(v) / math.sqrt(len(v)) if len(v) >= 2 else math.nan
+
+
+def best_curve(run: RunData) -> tuple[np.ndarray, np.ndarray]:
+    """``(rollouts (G,), best reward so far (G,))`` of a run; NaN while every rollout failed."""
+    x = np.array([row["evaluations"] for row in run.history], dtype=np.float64)
+    y = np.array(
+        [np.nan if row["best_reward"] is None else row["best_reward"] for row in run.history],
+        dtype=np.float64,
+    )
+    return x, y
+
+
+def mean_curve(
+    curves: Sequence[tuple[np.ndarray, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Several best-so-far curves on one rollout grid: ``(grid, mean, standard error, count)``.
+
+    Each curve holds its value until its next point and its last value after it ends (the best
+    so far does not change once a run stops); before its first point it has none. The standard
+    error is NaN where fewer than two curves have a value.
+    """
+    grid = np.unique(np.concatenate([x for x, _ in curves])) if curves else np.zeros(0)
+    values = np.full((len(curves), grid.size), np.nan)
+    for i, (x, y) in enumerate(curves):
+        idx = np.searchsorted(x, grid, side="right") - 1
+        values[i, idx >= 0] = y[idx[idx >= 0]]
+    count = np.sum(~np.isnan(values), axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        total = np.nansum(values, axis=0)
+        mean = np.where(count > 0, total / np.maximum(count, 1), np.nan)
+        sq = np.nansum((values - mean) ** 2, axis=0)
+        se = np.where(count >= 2, np.sqrt(sq / np.maximum(count - 1, 1) / np.maximum(count, 1)), np.nan)
+    return grid, mean, se, count
+
+
+SUMMARY_FIELDS = (
+    "env",
+    "algorithm",
+    "runs",
+    "successes",
+    "median_rollouts_to_success",
+    "best_reward_mean",
+    "best_reward_se",
+    "rollouts_mean",
+)
+"""Columns of ``summary.csv``."""
+
+
+@dataclass(frozen=True)
+class SummaryRow:
+    """One environment x algorithm over seeds.
+
+    ``median_rollouts_to_success`` is over the runs that succeeded (None if none did);
+    ``best_reward_mean`` and ``best_reward_se`` are over the final best rewards of the runs
+    (``se`` NaN for a single run).
+    """
+
+    env: str
+    algorithm: str
+    runs: int
+    successes: int
+    median_rollouts_to_success: float | None
+    best_reward_mean: float
+    best_reward_se: float
+    rollouts_mean: float
+
+
+def summarize(runs: Iterable[RunData]) -> list[SummaryRow]:
+    """One :class:`SummaryRow` per (env, algorithm), in first-seen order."""
+    groups: dict[tuple[str, str], list[RunData]] = {}
+    for run in runs:
+        groups.setdefault((run.env_id, run.algorithm), []).append(run)
+    out = []
+    for (env, algo), members in groups.items():
+        to_success = [r.first_success for r in members if r.first_success is not None]
+        best = [r.best_reward for r in members]
+        out.append(
+            SummaryRow(
+                env=env,
+                algorithm=algo,
+                runs=len(members),
+                successes=len(to_success),
+                median_rollouts_to_success=(
+                    float(statistics.median(to_success)) if to_success else None
+                ),
+                best_reward_mean=float(np.mean(best)),
+                best_reward_se=standard_error(best),
+                rollouts_mean=float(np.mean([r.evaluations for r in members])),
+            )
+        )
+    return out
+
+
+def _csv_value(v: Any) -> Any:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return ""
+    return v
+
+
+def write_summary_csv(rows: Sequence[SummaryRow], path: str | os.PathLike[str]) -> None:
+    """``summary.csv``: :data:`SUMMARY_FIELDS` columns, empty cells for missing values."""
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(SUMMARY_FIELDS)
+        for r in rows:
+            writer.writerow([_csv_value(getattr(r, k)) for k in SUMMARY_FIELDS])
+
+
+def write_summary_md(rows: Sequence[SummaryRow], path: str | os.PathLike[str]) -> None:
+    """``summary.md``: a Markdown table, one row per environment x algorithm."""
+    lines = [
+        "| env | algorithm | runs | successes | median rollouts to first success "
+        "| final best reward (mean ± s.e.) | rollouts used (mean) |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        median = "—" if r.median_rollouts_to_success is None else f"{r.median_rollouts_to_success:g}"
+        se = "" if math.isnan(r.best_reward_se) else f" ± {r.best_reward_se:.3f}"
+        lines.append(
+            f"| {r.env} | {r.algorithm} | {r.runs} | {r.successes} | {median} "
+            f"| {r.best_reward_mean:.3f}{se} | {r.rollouts_mean:g} |"
+        )
+    Path(path).write_text("\n".join(lines) + "\n")

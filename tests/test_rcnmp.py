@@ -1,0 +1,286 @@
+"""RC-NMP: the model, the operators, the replay buffer and RCNMPOptimizer's own behaviour.
+
+The protocol shared with the baselines (determinism, state round trips, misuse) is tested once
+for every optimizer in ``test_optimizer_contract.py``.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import rcnmp_opt
+from rcnmp_opt import RCNMPConfig, RCNMPOptimizer
+from rcnmp_opt.model import RCNMP, init_weights, sample_batch
+from rcnmp_opt.operators import crossover_latents, draw_cuts, mutate, smooth_noise, spline_matrix
+from rcnmp_opt.replay import ReplayBuffer
+
+TINY = dict(encoder_layers=(32, 16), decoder_layers=(32,), latent_dim=4)
+
+
+# ---------------------------------------------------------------------------------- operators
+def test_crossover_child_is_parent_a_before_the_cut_and_parent_b_after() -> None:
+    g = torch.Generator().manual_seed(0)
+    model = RCNMP(dim=2, latent_dim=4, encoder_layers=(16,), decoder_layers=(16, 16))
+    init_weights(model, g)
+    T, m = 50, 3
+    z_a, z_b = torch.randn(m, 4, generator=g), torch.randn(m, 4, generator=g)
+    cuts = draw_cuts(np.random.default_rng(0), m, 5, 45)
+    times, cond = torch.linspace(0, 1, T), torch.ones(2 * m, 1)
+    with torch.no_grad():
+        children, _ = model.decode(crossover_latents(z_a, z_b, cuts, T), times, cond)
+        dec_a, _ = model.decode(z_a, times, cond[:m])
+        dec_b, _ = model.decode(z_b, times, cond[:m])
+    for i, k in enumerate(cuts):
+        torch.testing.assert_close(children[i, :k], dec_a[i, :k])
+        torch.testing.assert_close(children[i, k:], dec_b[i, k:])
+        torch.testing.assert_close(children[m + i, :k], dec_b[i, :k])  # the mirror child
+        torch.testing.assert_close(children[m + i, k:], dec_a[i, k:])
+    assert not torch.allclose(children[0], dec_a[0])  # the cut really switches parents
+
+
+def test_cuts_are_drawn_from_the_configured_range() -> None:
+    cuts = draw_cuts(np.random.default_rng(1), 2000, 10, 150)
+    assert cuts.min() == 10 and cuts.max() == 149
+    with pytest.raises(ValueError, match="cut range"):
+        draw_cuts(np.random.default_rng(1), 3, 20, 20)
+
+
+def test_mutation_noise_is_smooth_and_zero_mean() -> None:
+    rng = np.random.default_rng(0)
+    noise = smooth_noise(rng, 400, 200, 2, 0.1)
+    white = rng.standard_normal(noise.shape) * noise.std()
+    smooth_d2 = np.mean(np.diff(noise, n=2, axis=1) ** 2)
+    white_d2 = np.mean(np.diff(white, n=2, axis=1) ** 2)
+    assert smooth_d2 < 1e-3 * white_d2
+    assert abs(noise.mean()) < 0.01 * noise.std() * 10
+    assert 0.07 < noise.std() < 0.13  # the knots' standard deviation carries over
+    moved = mutate(np.random.default_rng(0), np.zeros((400, 200, 2)), 0.1)
+    np.testing.assert_allclose(moved, noise)  # mutate adds exactly that noise
+
+
+def test_spline_matrix_interpolates_its_knots() -> None:
+    m = spline_matrix(96, 20, 5)
+    np.testing.assert_allclose(m.sum(axis=1), 1.0, atol=1e-9)  # constants are kept
+    with pytest.raises(ValueError, match="degree"):
+        spline_matrix(100, 4, 5)
+
+
+# ---------------------------------------------------------------------------------- model
+def test_training_batch_is_sampled_without_python_loops_and_respects_obs_max() -> None:
+    g = torch.Generator().manual_seed(0)
+    trajs, rewards = torch.randn(7, 40, 2), torch.rand(7)
+    b = sample_batch(trajs, rewards, batch_size=256, obs_max=5, n_targets=12, generator=g)
+    assert b.obs_y.shape == (256, 5, 2) and b.target_y.shape == (256, 12, 2)
+    n_obs = b.obs_mask.sum(1)
+    assert n_obs.min() == 1 and n_obs.max() == 5
+    # every observation is a real point of the trajectory whose reward it carries
+    idx = (b.obs_t[..., 0] * 39).round().long()
+    traj_of = [int(torch.nonzero(torch.isclose(rewards, r)).flatten()[0]) for r in b.reward[:, 0]]
+    for s in range(0, 256, 37):
+        torch.testing.assert_close(b.obs_y[s], trajs[traj_of[s], idx[s]])
+
+
+def test_loss_is_nll_plus_beta_kl_and_decreases_with_training() -> None:
+    g = torch.Generator().manual_seed(0)
+    model = RCNMP(dim=1, latent_dim=4, encoder_layers=(32,), decoder_layers=(32, 32))
+    init_weights(model, g)
+    t = torch.linspace(0, 1, 50)
+    trajs = torch.stack([torch.sin(3 * t) * a for a in (0.5, 1.0, 1.5)])[..., None]
+    rewards = torch.tensor([0.0, 0.5, 1.0])
+    adam = torch.optim.Adam(model.parameters(), lr=3e-3)
+    b = sample_batch(trajs, rewards, 32, 5, 50, torch.Generator().manual_seed(1))
+    total, nll, kl = model.loss(b, beta=0.5, generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(total.detach(), nll + 0.5 * kl)
+    first = float(nll)
+    for _ in range(300):
+        b = sample_batch(trajs, rewards, 32, 5, 50, g)
+        loss, nll, _ = model.loss(b, beta=0.01, generator=g)
+        adam.zero_grad()
+        loss.backward()
+        adam.step()
+    assert float(nll) < first - 1.0
+
+
+# ---------------------------------------------------------------------------------- replay
+def test_replay_keeps_last_best_and_random_and_never_loses_the_best() -> None:
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(4, 1, keep_last=3, keep_best=1, keep_random=2)
+    buf.add(np.zeros((1, 4, 1)), np.array([5.0]))  # the demonstration, best so far
+    for g in range(10):
+        rewards = rng.uniform(-10, 0, size=20)
+        buf.add_generation(np.full((20, 4, 1), float(g)), rewards, rng)
+        assert len(buf) <= 1 + 3 + 3
+        assert buf.rewards.max() == 5.0  # the best ever is kept
+    assert set(buf.trajectories[:, 0, 0]) >= {9.0}  # the newest generation is in
+    with pytest.raises(ValueError, match="finite"):
+        buf.add_generation(np.zeros((1, 4, 1)), np.array([np.nan]), rng)
+    bounded = ReplayBuffer(4, 1, keep_last=100, keep_random=None, capacity=30)
+    for _ in range(5):
+        bounded.add_generation(np.zeros((20, 4, 1)), rng.normal(size=20), rng)
+    assert len(bounded) == 30
+
+
+# ---------------------------------------------------------------------------------- optimizer
+def test_config_defaults_presets_and_validation() -> None:
+    c = RCNMPConfig()
+    assert (c.latent_dim, c.beta, c.population_size, c.obs_max) == (16, 0.01, 40, 5)
+    assert c.encoder_layers == (128, 128, 64, 32, 16)
+    assert c.mutation_scale(0) == 0.1 and c.mutation_scale(100) == 0.01
+    v = RCNMPConfig.via_points()
+    assert (v.latent_dim, v.beta, v.population_size, v.mutation_degree) == (4, 1.0, 20, 3)
+    with pytest.raises(TypeError, match="no_such_setting"):
+        RCNMPConfig(no_such_setting=1)  # type: ignore[call-arg]
+    with pytest.raises(TypeError, match="latent_dimension"):
+        RCNMPOptimizer(np.zeros((10, 1)), latent_dimension=3)
+    for bad in (
+        dict(latent_dim=0),
+        dict(crossover_range=(0.5, 0.2)),
+        dict(beta=-1.0),
+        dict(latent_sampling="wide"),
+        dict(mutation_degree=30),
+        dict(population_size=0),
+    ):
+        with pytest.raises(ValueError):
+            RCNMPConfig(**bad)
+
+
+def test_first_ask_is_the_demonstrations_then_noisy_variants() -> None:
+    demos = np.stack([np.zeros((30, 2)), np.ones((30, 2))])
+    opt = RCNMPOptimizer(demos, seed=0, population_size=6, **TINY)
+    cands = opt.ask()
+    assert [c.origin for c in cands] == ["init"] * 2 + ["init+mutation"] * 4
+    np.testing.assert_array_equal(cands[0].trajectory, demos[0])
+    np.testing.assert_array_equal(cands[1].trajectory, demos[1])
+    assert all(
+        0.0 < np.abs(c.trajectory - demos[i % 2]).max() < 1.0 for i, c in enumerate(cands[2:])
+    )
+    assert len({c.id for c in cands}) == 6 and all(c.generation == 0 for c in cands)
+
+
+def test_later_generations_are_samples_and_crossover_children_all_mutated() -> None:
+    opt = RCNMPOptimizer(
+        np.zeros((30, 1)), seed=0, population_size=10, train_steps=5, train_steps_first=5, **TINY
+    )
+    cands = opt.ask()
+    opt.tell(cands, [-float(np.abs(c.trajectory).sum()) for c in cands])
+    origins = [c.origin for c in opt.ask()]
+    assert origins == ["sample+mutation"] * 6 + ["crossover+mutation"] * 4  # 10 * 0.5 -> 4 even
+    ablated = RCNMPOptimizer(
+        np.zeros((30, 1)),
+        seed=0,
+        population_size=10,
+        crossover=False,
+        mutation=False,
+        train_steps=5,
+        train_steps_first=5,
+        **TINY,
+    )
+    c0 = ablated.ask()
+    ablated.tell(c0, [0.0] * 10)
+    assert [c.origin for c in ablated.ask()] == ["sample"] * 10
+
+
+def test_rewards_are_normalized_onto_unit_interval_for_the_network() -> None:
+    opt = RCNMPOptimizer(
+        np.zeros((20, 1)),
+        seed=0,
+        population_size=8,
+        train_steps=2,
+        train_steps_first=2,
+        replay_keep_random=None,
+        **TINY,
+    )
+    cands = opt.ask()
+    opt.tell(cands, [-1000.0 * i for i in range(8)])
+    r = opt.normalized_rewards()
+    assert r.max() == 1.0 and r.min() == 0.0
+    assert opt.buffer.rewards[np.argmax(r)] == 0.0  # best raw reward <-> condition 1.0
+
+
+def test_failed_rollouts_count_but_are_never_trained_on() -> None:
+    opt = RCNMPOptimizer(
+        np.zeros((20, 1)),
+        seed=0,
+        population_size=6,
+        train_steps=2,
+        train_steps_first=2,
+        replay_keep_random=None,
+        **TINY,
+    )
+    cands = opt.ask()
+    opt.tell(
+        cands,
+        [0.0, -1.0, np.nan, -2.0, np.inf, -3.0],
+        failed=[False, False, True, False, True, False],
+    )
+    assert opt.evaluations == 6 and len(opt.buffer) == 4
+    assert np.all(np.isfinite(opt.buffer.rewards))
+
+
+def test_from_env_reads_shape_bounds_and_initial_trajectory() -> None:
+    env = gym.make("rcnmp/BottlePassing2D-v0")
+    opt = RCNMPOptimizer.from_env(env, seed=0, **TINY)
+    assert (opt.horizon, opt.dim) == (200, 2)
+    np.testing.assert_array_equal(opt.low, env.action_space.low)
+    cands = opt.ask()
+    np.testing.assert_allclose(cands[0].trajectory, np.linspace([0.5, -0.4], [0.5, 0.4], 200))
+    assert all(env.action_space.contains(c.trajectory) for c in cands)
+    via = RCNMPOptimizer.from_env(gym.make("rcnmp/ViaPoints-v0"), seed=0)
+    assert via.config.latent_dim == 4  # the via-point preset
+    assert (
+        RCNMPOptimizer.from_env(gym.make("rcnmp/ViaPoints-v0"), latent_dim=6).config.latent_dim == 6
+    )
+
+
+def test_halves_the_error_on_a_smooth_target_within_300_evaluations() -> None:
+    T = 100
+    t = np.linspace(0, 1, T)
+    target = (0.3 * np.sin(2 * np.pi * t) + 0.2 * t)[:, None]
+    opt = RCNMPOptimizer(np.zeros((T, 1)), seed=0, max_evaluations=300)
+    start_error = float(np.abs(target).mean())
+    while not opt.stop():
+        cands = opt.ask()
+        opt.tell(cands, [-float(np.abs(c.trajectory - target).mean()) for c in cands])
+    assert opt.result.evaluations == 320  # 8 generations of 40: the budget is checked per ask
+    assert -opt.result.best_reward <= 0.5 * start_error
+    assert opt.stop() == {"max_evaluations": 300}
+
+
+def _six_demonstrations() -> np.ndarray:
+    x = np.linspace(-0.5, 0.5, 200)
+    params = [
+        (0.65, -0.456),
+        (0.45, -0.478),
+        (0.35, -0.4102),
+        (-0.65, 0.456),
+        (-0.45, 0.478),
+        (-0.35, 0.4102),
+    ]
+    curves = [np.exp(-(x**2) / (2 * s * s)) / (np.sqrt(2 * np.pi) * s) + o for s, o in params]
+    return np.stack(curves)[:, :, None]
+
+
+def test_paper_iv_a_prior_samples_cover_the_demonstrations() -> None:
+    demos = _six_demonstrations()
+    opt = RCNMPOptimizer(demos, seed=0, train_steps_first=3000)
+    cands = opt.ask(n=6)
+    assert [c.origin for c in cands] == ["init"] * 6
+    opt.tell(cands, [0.0] * 6)
+    samples = opt.sample(20, variance=1.0)
+    mid = demos[:, 100, 0]
+    lo, hi = mid.min(), mid.max()
+    s = np.clip(samples[:, 100, 0], lo, hi)
+    coverage = (s.max() - s.min()) / (hi - lo)
+    assert coverage >= 0.8, f"prior samples cover {coverage:.0%} of the demonstrations at t=0.5"
+    np.testing.assert_allclose(samples[:, 0, 0], demos[0, 0, 0], atol=0.15)  # common start
+
+
+def test_rollout_helper_scores_one_episode() -> None:
+    env = gym.make("rcnmp/BottlePassing2D-v0")
+    _, info = env.reset(seed=0)
+    res = rcnmp_opt.rollout(env, info["initial_trajectory"], seed=0)
+    assert round(res.reward, 2) == -8.12 and res.success is False
+    assert res.info["n_bottles_down"] == 2
