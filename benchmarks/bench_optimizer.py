@@ -1,0 +1,71 @@
+"""Time one RC-NMP generation (``ask`` + ``tell``, training included) with the bottle defaults.
+
+T = 200, d = 2, 40 candidates per generation; rewards come from the planar bottle task so that
+the replay buffer holds what a real run holds. Prints the median and spread of the generation
+time, the training steps per second and the final training loss (the model must still fit).
+
+    .venv/bin/python benchmarks/bench_optimizer.py [--generations 12] [--seed 0]
+
+Target (issue 2): a median of 1.0 s or less per generation on 2 CPU cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import rcnmp_opt  # noqa: F401  (registers the environments)
+from rcnmp_opt import RCNMPOptimizer
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--generations", type=int, default=12)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    env = gym.make("rcnmp/BottlePassing2D-v0")
+    opt = RCNMPOptimizer.from_env(env, seed=args.seed)
+    c = opt.config
+    times, fits = [], []
+    for _ in range(args.generations):
+        start = time.perf_counter()
+        cands = opt.ask()
+        ask_done = time.perf_counter()
+        rewards, _ = env.unwrapped.score(np.stack([x.trajectory for x in cands]))
+        score_done = time.perf_counter()
+        opt.tell(cands, rewards.tolist())
+        end = time.perf_counter()
+        if opt.generation > 1:  # generation 0 trains from scratch with train_steps_first
+            times.append((ask_done - start) + (end - score_done))
+        fits.append(dict(opt.last_loss))
+    med = statistics.median(times)
+    print(
+        f"machine: {platform.machine()}, {torch.get_num_threads()} torch threads available, "
+        f"config num_threads={c.num_threads}"
+    )
+    print(
+        f"setting: T={opt.horizon}, d={opt.dim}, population={c.population_size}, "
+        f"train_steps={c.train_steps} x batch {c.batch_size} x {c.n_targets} targets"
+    )
+    print(
+        f"generation ask+tell (training included), {len(times)} generations: "
+        f"median {med:.3f} s, min {min(times):.3f} s, max {max(times):.3f} s"
+    )
+    print(f"training throughput: {c.train_steps / med:.0f} steps/s (upper bound: ask included)")
+    last = fits[-1]
+    print(
+        f"final training loss: {last['loss']:.3f} (NLL per point {last['nll']:.3f}, "
+        f"KL {last['kl']:.3f}); generation-1 loss: {fits[0]['loss']:.3f}"
+    )
+    print(f"target 1.0 s: {'met' if med <= 1.0 else 'MISSED'}")
+
+
+if __name__ == "__main__":
+    main()
