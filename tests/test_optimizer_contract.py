@@ -192,3 +192,17 @@ def test_stop_criteria_and_result(name: str) -> None:
     cands = reached.ask()
     reached.tell(cands, [0.0] * len(cands))
     assert reached.stop() == {"target_reward": -1.0}
+
+
+def test_late_tells_are_accepted_without_starting_a_generation(name: str) -> None:
+    opt = make(name)
+    run(opt, 1)
+    early = opt.ask()  # generation 1, left untold
+    later = opt.ask()  # asking again starts generation 2
+    assert {c.generation for c in early} == {1} and {c.generation for c in later} == {2}
+    opt.tell(later, [_reward(c.trajectory) for c in later])
+    assert opt.generation == 3
+    opt.tell(early, [_reward(c.trajectory) for c in early])  # late: kept as training data
+    assert opt.generation == 3 and opt.evaluations == 24 and opt.pending == []
+    run(opt, 1)
+    assert opt.generation == 4 and opt.evaluations == 32

@@ -9,8 +9,10 @@ random generators, checkpoints) lives here once; an algorithm implements three h
 - ``_update(batch)``: learn from a completed generation (a list of :class:`Evaluation`);
 - ``_algo_state()`` / ``_load_algo_state(state)``: the algorithm's own state.
 
-A generation is *completed* when every candidate of the latest ``ask`` has been told. Candidates of
-an older generation that are told late are kept and handed to the next ``_update`` with the rest.
+A generation is *completed* when every candidate of the latest ``ask`` has been told; ``tell`` then
+calls ``_update``. Asking again before that starts a new generation; candidates of older
+generations told late are kept and handed to the next ``_update`` with the rest, as training
+data like any other (each algorithm documents how it weighs them).
 """
 
 from __future__ import annotations
@@ -182,7 +184,8 @@ class BaseOptimizer(abc.ABC):
         self.evaluations = 0
         self._next_id = 0
         self._pending: dict[int, Candidate] = {}
-        self._told: list[Evaluation] = []
+        self._told: list[Evaluation] = []  # told since the last update, late ones included
+        self._open = False  # the latest ask's generation is not fully told yet
         self._best_reward = -math.inf
         self._best_trajectory: np.ndarray | None = None
 
@@ -229,11 +232,11 @@ class BaseOptimizer(abc.ABC):
         """The next generation's candidates (``n`` of them, default ``population_size``)."""
         if n is not None and (not isinstance(n, (int, np.integer)) or n < 1):
             raise ValueError(f"n must be a positive integer or None, got {n!r}")
-        if self._told and not self._pending_in(self.generation):
-            self._complete_generation()
-        if self._pending_in(self.generation):
-            # Asking again before the generation was told: the untold ones become late tells.
+        if self._open:
+            # Asked again before the generation was told: what was told of it waits for the
+            # next update, and the rest become late tells.
             self.generation += 1
+        self._open = True
         proposals = self._propose(int(n) if n is not None else self.config.population_size)
         candidates = []
         for p in proposals:
@@ -291,16 +294,13 @@ class BaseOptimizer(abc.ABC):
             if reward > self._best_reward:
                 self._best_reward = reward
                 self._best_trajectory = np.array(cand.trajectory)
-        if not self._pending_in(self.generation):
+        if self._open and not any(c.generation == self.generation for c in self._pending.values()):
             self._complete_generation()
 
-    def _pending_in(self, generation: int) -> bool:
-        return any(c.generation == generation for c in self._pending.values())
-
     def _complete_generation(self) -> None:
-        if not self._told:
-            return
+        """The latest generation is fully told: learn from it (and from late tells)."""
         batch, self._told = self._told, []
+        self._open = False
         self._update(batch)
         self.generation += 1
 
@@ -356,6 +356,7 @@ class BaseOptimizer(abc.ABC):
             "generation": self.generation,
             "evaluations": self.evaluations,
             "next_id": self._next_id,
+            "open": self._open,
             "pending": [_candidate_state(c) for c in self._pending.values()],
             "told": [
                 {**_candidate_state(e.candidate), "reward": e.reward, "failed": e.failed}
@@ -378,6 +379,7 @@ class BaseOptimizer(abc.ABC):
         self.generation = int(state["generation"])
         self.evaluations = int(state["evaluations"])
         self._next_id = int(state["next_id"])
+        self._open = bool(state["open"])
         self._pending = {}
         for s in state["pending"]:
             cand = _candidate_from_state(s)
