@@ -405,13 +405,21 @@ class BaseOptimizer(abc.ABC):
         """An optimizer restored from a file written by :meth:`save`."""
         state = checkpoint.load(path)
         checkpoint.check_compatible(state, cls.algorithm, None, path=path)
-        opt = cls(
-            state["initial_trajectories"],
-            seed=state["seed"],
-            bounds=tuple(state["bounds"]),
-            **state["config"],
-        )
-        opt.load_state_dict(state)
+        try:
+            opt = cls(
+                state["initial_trajectories"],
+                seed=state["seed"],
+                bounds=tuple(state["bounds"]),
+                **state["config"],
+            )
+            opt.load_state_dict(state)
+        except checkpoint.CheckpointError:
+            raise
+        except Exception as exc:  # an edited file that still carries a valid digest
+            raise checkpoint.CheckpointError(
+                f"checkpoint {path} holds an unusable {cls.algorithm} state: "
+                f"{type(exc).__name__}: {exc}"
+            ) from None
         return opt
 
     def __repr__(self) -> str:

@@ -3,12 +3,17 @@
 A state (nested dicts and lists of plain Python values, numpy arrays and torch tensors) is split
 into a JSON document and a flat table of tensors, and written with ``torch.save``. Loading uses
 ``torch.load(weights_only=True)``, whose unpickler accepts tensors and primitive containers only,
-so a file carrying a pickled object is refused before anything in it runs. Writes are atomic: a
-temporary file in the same folder is flushed, fsynced and renamed over the target.
+so a file carrying a pickled object is refused before anything in it runs. A header with the
+SHA-256 of the payload catches truncation, bit flips and edits made without rewriting it. Writes are
+atomic: a temporary file in the same folder is flushed, fsynced and renamed over the target.
+A checkpoint written by a package version with another ``major.minor`` (before 1.0: another
+minor) is refused, since the layout of an optimizer's state may change between them.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import os
 import tempfile
@@ -114,14 +119,18 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
         os.close(dir_fd)
 
 
-def save(state: Any, path: str | os.PathLike[str]) -> None:
-    """Write ``state`` to ``path`` atomically."""
-    import io
+_MAGIC = b"RCNMPCKPT1 "
 
+
+def save(state: Any, path: str | os.PathLike[str]) -> None:
+    """Write ``state`` to ``path`` atomically: a header with the payload's SHA-256, then the
+    ``torch.save`` payload."""
     document, tensors = encode(state)
     buf = io.BytesIO()
     torch.save({"format": FORMAT, "state": document, "tensors": tensors}, buf)
-    atomic_write_bytes(path, buf.getvalue())
+    payload = buf.getvalue()
+    digest = hashlib.sha256(payload).hexdigest().encode()
+    atomic_write_bytes(path, _MAGIC + digest + b"\n" + payload)
 
 
 def load(path: str | os.PathLike[str]) -> Any:
@@ -129,25 +138,34 @@ def load(path: str | os.PathLike[str]) -> Any:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
-    try:
-        raw = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many kinds on corrupted or unsafe files
+    data = path.read_bytes()
+    header, _, payload = data.partition(b"\n")
+    if not header.startswith(_MAGIC):
+        raise CheckpointError(f"checkpoint {path} is not an rcnmp_opt checkpoint (no header)")
+    if header[len(_MAGIC) :] != hashlib.sha256(payload).hexdigest().encode():
         raise CheckpointError(
-            f"checkpoint {path} cannot be read safely (truncated, corrupted or not written by "
-            f"rcnmp_opt): {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-        ) from None
-    if not isinstance(raw, dict) or raw.get("format") != FORMAT:
-        raise CheckpointError(f"checkpoint {path} is not an {FORMAT} file")
+            f"checkpoint {path} is truncated, corrupted or was edited: its checksum does not "
+            "match its contents"
+        )
     try:
-        tensors = raw["tensors"]
+        raw = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
+    except Exception as exc:  # an unsafe payload: refused by the weights-only unpickler
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        raise CheckpointError(
+            f"checkpoint {path} cannot be read safely: {type(exc).__name__}: {first}"
+        ) from None
+    try:
+        if not isinstance(raw, dict) or raw.get("format") != FORMAT:
+            raise TypeError(f"not an {FORMAT} payload")
+        tensors, document = raw["tensors"], raw["state"]
         if not isinstance(tensors, dict) or not all(
             isinstance(t, torch.Tensor) for t in tensors.values()
         ):
             raise TypeError("tensor table is malformed")
-        return decode(raw["state"], tensors)
+        return decode(document, tensors)
     except Exception as exc:
         raise CheckpointError(
-            f"checkpoint {path} is corrupted or was edited: {type(exc).__name__}: {exc}"
+            f"checkpoint {path} is malformed: {type(exc).__name__}: {exc}"
         ) from None
 
 
@@ -168,8 +186,19 @@ def check_compatible(
         raise CheckpointError(
             f"{where} was written by algorithm {state.get('algorithm')!r}, not {algorithm!r}"
         )
+    written = str(state.get("package_version", ""))
+    if _series(written) != _series(package_version()):
+        raise CheckpointError(
+            f"{where} was written by rcnmp-opt {written or '(unknown)'}, which is incompatible "
+            f"with this rcnmp-opt {package_version()} (another major.minor series)"
+        )
     if shape is not None and tuple(state.get("shape", ())) != tuple(shape):
         raise CheckpointError(
             f"{where} holds trajectories of shape {tuple(state.get('shape', ()))}, "
             f"this optimizer uses {tuple(shape)}"
         )
+
+
+def _series(version: str) -> tuple[str, ...]:
+    """``"0.1.0.dev0"`` -> ``("0", "1")``: versions that share a checkpoint layout."""
+    return tuple(version.split("+")[0].split(".")[:2])
