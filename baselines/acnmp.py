@@ -118,7 +118,10 @@ class ACNMP(CNMP):
             base = means[-1]  # the latest generation's mean rollout
         else:
             base = float(rewards.mean())
-        adv = (rewards - base) / rewards.std()
+        spread = float(rewards.std())
+        if not spread > 0:  # rewards equal to within float64 (their squares underflow)
+            return None
+        adv = (rewards - base) / spread
         return np.stack([np.asarray(e.candidate.trajectory) for e in samples]), adv
 
     def _adapted_mean(self, actions: np.ndarray, adv: np.ndarray) -> np.ndarray | None:

@@ -30,6 +30,7 @@ import torch
 from rcnmp_opt import checkpoint
 
 __all__ = [
+    "MAX_ABS_REWARD",
     "BaseConfig",
     "BaseOptimizer",
     "Candidate",
@@ -38,6 +39,11 @@ __all__ = [
     "Proposal",
     "as_trajectories",
 ]
+
+
+MAX_ABS_REWARD = 1e100
+"""Largest reward magnitude ``tell`` accepts: beyond it, squares and spreads of rewards
+overflow float64 inside the updates."""
 
 
 @dataclass(frozen=True)
@@ -261,7 +267,8 @@ class BaseOptimizer(abc.ABC):
 
         ``failed`` marks rollouts that produced no reward (a crashed simulator, say): they count
         toward the budget, rank worst and are never trained on. Their reward may be anything,
-        NaN included. Without the mark, a NaN or inf reward raises ``ValueError``.
+        NaN included. Without the mark, a NaN or inf reward, or one of magnitude above
+        ``MAX_ABS_REWARD`` (1e100), raises ``ValueError``.
         """
         ids = [c.id if isinstance(c, Candidate) else c for c in candidates]
         rewards = [float(r) for r in rewards]
@@ -280,6 +287,12 @@ class BaseOptimizer(abc.ABC):
             if cid not in self._pending:
                 state = "already told" if 0 <= cid < self._next_id else "never asked"
                 raise KeyError(f"candidate id {cid} was {state}")
+            if not f and math.isfinite(r) and abs(r) > MAX_ABS_REWARD:
+                raise ValueError(
+                    f"reward {i} (candidate {cid}) is {r:g}; rewards must lie within "
+                    f"+-{MAX_ABS_REWARD:g} (rescale them: every optimizer here is invariant to a "
+                    "positive scale of the reward up to its own normalization)"
+                )
             if not f and not math.isfinite(r):
                 raise ValueError(
                     f"reward {i} (candidate {cid}) is {r}; "
