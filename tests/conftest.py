@@ -8,7 +8,7 @@ if not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
-from hypothesis import settings  # noqa: E402
+from hypothesis import settings
 
 # CI runs the same examples every time; local runs explore new ones.
 settings.register_profile("ci", derandomize=True, database=None)
