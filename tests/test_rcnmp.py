@@ -13,6 +13,7 @@ import torch
 
 import rcnmp_opt
 from rcnmp_opt import RCNMPConfig, RCNMPOptimizer
+from rcnmp_opt.baselines import CNMP
 from rcnmp_opt.model import RCNMP, init_weights, sample_batch
 from rcnmp_opt.operators import crossover_latents, draw_cuts, mutate, smooth_noise, spline_matrix
 from rcnmp_opt.replay import ReplayBuffer
@@ -55,7 +56,7 @@ def test_mutation_noise_is_smooth_and_zero_mean() -> None:
     smooth_d2 = np.mean(np.diff(noise, n=2, axis=1) ** 2)
     white_d2 = np.mean(np.diff(white, n=2, axis=1) ** 2)
     assert smooth_d2 < 1e-3 * white_d2
-    assert abs(noise.mean()) < 0.01 * noise.std() * 10
+    assert abs(noise.mean()) < 0.02 * noise.std()
     assert 0.07 < noise.std() < 0.13  # the knots' standard deviation carries over
     moved = mutate(np.random.default_rng(0), np.zeros((400, 200, 2)), 0.1)
     np.testing.assert_allclose(moved, noise)  # mutate adds exactly that noise
@@ -263,7 +264,7 @@ def _six_demonstrations() -> np.ndarray:
     return np.stack(curves)[:, :, None]
 
 
-def test_paper_iv_a_prior_samples_cover_the_demonstrations() -> None:
+def test_paper_iv_a_prior_samples_cover_the_demonstrations_where_cnmp_gives_one_curve() -> None:
     demos = _six_demonstrations()
     opt = RCNMPOptimizer(demos, seed=0, train_steps_first=3000)
     cands = opt.ask(n=6)
@@ -276,6 +277,11 @@ def test_paper_iv_a_prior_samples_cover_the_demonstrations() -> None:
     coverage = (s.max() - s.min()) / (hi - lo)
     assert coverage >= 0.8, f"prior samples cover {coverage:.0%} of the demonstrations at t=0.5"
     np.testing.assert_allclose(samples[:, 0, 0], demos[0, 0, 0], atol=0.15)  # common start
+    # CNMP's deterministic representation gives one curve for the same condition (paper IV.A).
+    cnmp = CNMP(demos, seed=0, train_steps=300)
+    curves = cnmp.sample(20)
+    assert np.abs(curves - curves[0]).max() < 1e-9
+    assert np.abs(samples - samples[0]).max(axis=(1, 2)).max() > 0.3
 
 
 def test_rollout_helper_scores_one_episode() -> None:
