@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import copy
 import doctest
+import gc
 import math
+import threading
 
 import gymnasium as gym
 import numpy as np
 import pytest
 
 import rcnmp_opt.envs
+from rcnmp_opt import CheckpointError, checkpoint
 from rcnmp_opt.baselines import _gaussian, cmaes, dreps, reps
 from rcnmp_opt.baselines._gaussian import finite_rewards
 from rcnmp_opt.baselines.cmaes import CMAES
@@ -217,29 +221,44 @@ def test_cmaes_candidates_do_not_depend_on_the_callers_global_draws() -> None:
         b.tell(cb, [_smooth_reward(c.trajectory) for c in cb])
 
 
+def _spy_on_pycma_tells(opt: CMAES) -> list[np.ndarray]:
+    """The values each later pycma ``tell`` of ``opt`` receives, in order."""
+    told: list[np.ndarray] = []
+    tell = opt._cma_tell
+
+    def spy(xs: np.ndarray, fs: np.ndarray) -> None:
+        told.append(np.array(fs))
+        tell(xs, fs)
+
+    opt._cma_tell = spy  # type: ignore[method-assign]
+    return told
+
+
 def test_cmaes_buffers_generations_smaller_than_the_population() -> None:
     opt = _small(CMAES)  # population 12
+    told = _spy_on_pycma_tells(opt)
     cands = opt.ask(7)
     opt.tell(cands, [_smooth_reward(c.trajectory) for c in cands])
-    assert opt._es.countiter == 0  # 7 < 12: waits
+    assert opt._es.countiter == 0 and told == []  # 7 < 12: waits
     cands = opt.ask(7)
     rewards = [_smooth_reward(c.trajectory) for c in cands]
     opt.tell(cands, rewards, failed=[i == 0 for i in range(7)])
     assert opt._es.countiter == 1  # 14 told together
-    told_f = opt._log[-1]["f"]
+    (told_f,) = told
     assert told_f.shape == (14,) and np.all(np.isfinite(told_f))
     assert told_f[7] > np.max(np.delete(told_f, 7))  # the failure ranks worst
 
 
-def test_cmaes_late_tells_wait_for_an_ask() -> None:
+def test_cmaes_late_tells_join_the_next_generation() -> None:
     opt = _small(CMAES)
+    told = _spy_on_pycma_tells(opt)
     first, second = opt.ask(), opt.ask()  # asked again before telling: first is told late
     opt.tell(second, [_smooth_reward(c.trajectory) for c in second])
-    opt.tell(first, [_smooth_reward(c.trajectory) for c in first])  # no ask since pycma's tell
-    assert opt._es.countiter == 1 and len(opt._buffer_x) == 12
+    opt.tell(first, [_smooth_reward(c.trajectory) for c in first])  # late: waits in the base
+    assert opt._es.countiter == 1 and [len(f) for f in told] == [12]
     cands = opt.ask()
     opt.tell(cands, [_smooth_reward(c.trajectory) for c in cands])
-    assert opt._es.countiter == 2
+    assert opt._es.countiter == 2 and [len(f) for f in told] == [12, 24]
 
 
 def test_cmaes_round_trip_with_a_partial_buffer(tmp_path) -> None:
@@ -258,6 +277,168 @@ def test_cmaes_round_trip_with_a_partial_buffer(tmp_path) -> None:
         loaded.tell([c.id for c in mine], rewards)
     np.testing.assert_array_equal(opt.mean, loaded.mean)
     assert opt.sigma == loaded.sigma
+
+
+def _cmaes_run_with_failures(opt: CMAES, generations: int) -> list[np.ndarray]:
+    """``generations`` generations, every seventh candidate a failed rollout; the asked params."""
+    asked = []
+    for _ in range(generations):
+        cands = opt.ask()
+        failed = [c.id % 7 == 0 for c in cands]
+        opt.tell(cands, [_smooth_reward(c.trajectory) for c in cands], failed=failed)
+        asked.append(np.stack([c.params for c in cands]))
+    return asked
+
+
+@pytest.mark.parametrize("via", ["state_dict", "file"])
+@pytest.mark.parametrize("pending", [False, True])
+def test_cmaes_restored_at_generation_25_asks_what_the_original_asks(
+    via: str, pending: bool, tmp_path
+) -> None:
+    def finish_and_run_5(opt: CMAES) -> list[np.ndarray]:
+        rest = opt.pending
+        opt.tell([c.id for c in rest], [_smooth_reward(c.trajectory) for c in rest])
+        return _cmaes_run_with_failures(opt, 5)
+
+    original = _small(CMAES, seed=11)
+    _cmaes_run_with_failures(original, 25)
+    if pending:  # a generation half told, and a partial buffer in the state
+        cands = original.ask()
+        original.tell(cands[:5], [_smooth_reward(c.trajectory) for c in cands[:5]])
+    state = original.state_dict()  # a snapshot: the original runs on before it is loaded
+    original.save(tmp_path / "g25.pt")
+    mine = finish_and_run_5(original)  # generations 25 to 29 (26 to 30 with one pending)
+    if via == "state_dict":
+        restored = _small(CMAES, seed=99)  # another seed: everything must come from the state
+        restored.load_state_dict(state)
+    else:
+        restored = CMAES.load(tmp_path / "g25.pt")
+    theirs = finish_and_run_5(restored)
+    for x, y in zip(mine, theirs, strict=True):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(original._es.C, restored._es.C)
+    assert original.sigma == restored.sigma and original._es.countiter == restored._es.countiter
+
+
+def test_cmaes_restores_pycmas_object_graph() -> None:
+    opt = _small(CMAES, seed=2)
+    _run(opt, 6)
+    es = _small(CMAES, seed=3)
+    es.load_state_dict(opt.state_dict())
+    a, b = opt._es, es._es
+    assert b is not a and b.sp0 is b.sp and b.logger.es is b  # shared references stay shared
+    assert b.C is b.sm.C and np.shares_memory(b.dC, b.C)  # views stay views (dC = diag(C))
+    assert b.sm.B.flags.f_contiguous == a.sm.B.flags.f_contiguous
+    assert type(b.opts) is type(a.opts) and type(b.sp.weights) is type(a.sp.weights)
+    assert list(b.boundary_handler._bounds_dict) == list(a.boundary_handler._bounds_dict)
+    assert b.sigma_vec.scaling.shape == a.sigma_vec.scaling.shape  # 0-d arrays stay 0-d
+    assert b.opts["randn"] == np.random.randn  # callables: the fresh strategy's
+    assert b.countiter == a.countiter and type(b.sigma) is type(a.sigma)
+
+
+def _state_bytes(state: dict) -> tuple[int, int]:
+    """(bytes of the arrays, characters of the JSON document) of a state as a checkpoint."""
+    document, tensors = checkpoint.encode(state)
+    return sum(t.numel() * t.element_size() for t in tensors.values()), len(document)
+
+
+def test_cmaes_state_size_does_not_grow_with_the_run() -> None:
+    opt = _small(CMAES, seed=4)
+    _run(opt, 10)
+    arrays_10, doc_10 = _state_bytes(opt.state_dict())
+    _run(opt, 50)
+    arrays_60, doc_60 = _state_bytes(opt.state_dict())
+    print(f"\nCMAES state: {arrays_10} + {doc_10} bytes after 10, {arrays_60} + {doc_60} after 60")
+    assert arrays_60 == pytest.approx(arrays_10, rel=0.05)
+    # pycma's one long history: best and median fitness every 5th iteration (it caps it itself).
+    assert doc_60 == pytest.approx(doc_10, rel=0.1)
+    assert len(opt._es.fit.histbest) == len(opt._es.fit.histmedian) == 60 // 5
+
+
+class _Trap:
+    """Counts every instance ever made: ``__del__`` runs even for ``object.__new__`` ones."""
+
+    made = 0
+
+    def __new__(cls) -> _Trap:
+        _Trap.made += 1
+        return super().__new__(cls)
+
+    def __del__(self) -> None:
+        _Trap.made += 1
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        f"{_Trap.__module__}:{_Trap.__qualname__}",
+        "builtins:object",
+        "collections:OrderedDict",
+        "cmafake:Thing",
+        "cma.evolution_strategy:np.random.RandomState",  # not defined in cma, only imported there
+        "cma.evolution_strategy:os.system",
+        "cma.evolution_strategy:CMAEvolutionStrategy.__class__",
+        "cma.no_such_module:Thing",
+        "cma.evolution_strategy:CMAEvolutionStrategy;import os",
+    ],
+)
+@pytest.mark.parametrize("where", ["root", "nested"])
+def test_cmaes_state_naming_a_class_outside_cma_is_refused(name: str, where: str, tmp_path) -> None:
+    opt = _run(_small(CMAES, seed=1), 2)
+    state = copy.deepcopy(opt.state_dict())
+    node = state["algo"]["es"]
+    (node if where == "root" else node["attrs"]["sm"])["class"] = name
+    with pytest.raises(CheckpointError, match="only classes of the cma package"):
+        _small(CMAES).load_state_dict(state)
+    checkpoint.save(state, tmp_path / "edited.pt")  # a consistent checksum: only the class fails
+    with pytest.raises(CheckpointError, match="only classes of the cma package"):
+        CMAES.load(tmp_path / "edited.pt")
+    gc.collect()
+    assert _Trap.made == 0
+
+
+def test_cmaes_state_that_cannot_be_represented_raises_clearly(tmp_path) -> None:
+    opt = _run(_small(CMAES, seed=1), 2)
+    opt._es.lock = threading.Lock()  # not pycma's, not plain data
+    with pytest.raises(TypeError, match=r"es\.lock.*cannot save"):
+        opt.state_dict()
+    del opt._es.lock
+    opt._es.opts["is_feasible"] = lambda x, f: True  # a callable no fresh strategy has
+    opt.save(tmp_path / "lambda.pt")
+    with pytest.raises(CheckpointError, match=r"is_feasible.*callable"):
+        CMAES.load(tmp_path / "lambda.pt")
+
+
+def _first_node(node, kind: str):
+    """The first node of type ``kind`` in an encoded pycma state, depth first."""
+    children = node.values() if isinstance(node, dict) else node if isinstance(node, list) else ()
+    if isinstance(node, dict) and node.get("t") == kind:
+        return node
+    return next((n for c in children if (n := _first_node(c, kind)) is not None), None)
+
+
+@pytest.mark.parametrize(
+    ("edit", "match"),
+    [
+        (lambda es: _first_node(es, "view").update(offset=10**6), "strides"),  # past its base
+        (lambda es: es["attrs"].update(mean={"t": "ref", "id": 10**6}), "unknown object"),
+        (lambda es: es["attrs"].update(mean={"t": "scalar", "dtype": "object", "v": 1}), "dtype"),
+        (lambda es: es["attrs"].update(mean={"t": "array", "v": [1.0]}), "malformed"),
+        (lambda es: es["attrs"].update(mean={"t": "pickle"}), "unknown"),
+    ],
+)
+def test_cmaes_malformed_state_is_refused(edit, match: str) -> None:
+    state = copy.deepcopy(_run(_small(CMAES, seed=1), 3).state_dict())
+    edit(state["algo"]["es"])
+    with pytest.raises(CheckpointError, match=match):
+        _small(CMAES).load_state_dict(state)
+
+
+def test_cmaes_state_of_another_pycma_version_is_refused() -> None:
+    state = _run(_small(CMAES), 1).state_dict()
+    state["algo"]["cma_version"] = "0.0.1"
+    with pytest.raises(CheckpointError, match="pycma"):
+        _small(CMAES).load_state_dict(state)
 
 
 # ---------------------------------------------------------------- every algorithm

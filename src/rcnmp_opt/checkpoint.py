@@ -63,7 +63,7 @@ def encode(state: Any) -> tuple[str, dict[str, torch.Tensor]]:
             if x.dtype == object:
                 raise TypeError("object arrays cannot be saved in a checkpoint")
             key = f"t{len(tensors)}"
-            tensors[key] = torch.from_numpy(np.ascontiguousarray(x).copy())
+            tensors[key] = torch.from_numpy(np.ascontiguousarray(x).reshape(x.shape).copy())
             return {"__ndarray__": key}
         if isinstance(x, dict):
             bad = [k for k in x if not isinstance(k, str)]
