@@ -10,6 +10,7 @@ from rcnmp_opt.base import BaseOptimizer, Candidate, OptimizeResult
 from rcnmp_opt.checkpoint import CheckpointError
 from rcnmp_opt.optimizer import RCNMPConfig, RCNMPOptimizer
 from rcnmp_opt.rollout import RolloutResult, rollout
+from rcnmp_opt.runner import RunResult, optimize
 
 __all__ = [
     "BaseOptimizer",
@@ -19,6 +20,8 @@ __all__ = [
     "RCNMPConfig",
     "RCNMPOptimizer",
     "RolloutResult",
+    "RunResult",
+    "optimize",
     "rollout",
 ]
 

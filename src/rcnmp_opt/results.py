@@ -147,7 +147,9 @@ def mean_curve(
         total = np.nansum(values, axis=0)
         mean = np.where(count > 0, total / np.maximum(count, 1), np.nan)
         sq = np.nansum((values - mean) ** 2, axis=0)
-        se = np.where(count >= 2, np.sqrt(sq / np.maximum(count - 1, 1) / np.maximum(count, 1)), np.nan)
+        se = np.where(
+            count >= 2, np.sqrt(sq / np.maximum(count - 1, 1) / np.maximum(count, 1)), np.nan
+        )
     return grid, mean, se, count
 
 
@@ -232,7 +234,9 @@ def write_summary_md(rows: Sequence[SummaryRow], path: str | os.PathLike[str]) -
         "|---|---|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
-        median = "—" if r.median_rollouts_to_success is None else f"{r.median_rollouts_to_success:g}"
+        median = (
+            "—" if r.median_rollouts_to_success is None else f"{r.median_rollouts_to_success:g}"
+        )
         se = "" if math.isnan(r.best_reward_se) else f" ± {r.best_reward_se:.3f}"
         lines.append(
             f"| {r.env} | {r.algorithm} | {r.runs} | {r.successes} | {median} "

@@ -26,16 +26,13 @@ The library never prints: progress goes to callbacks (see :class:`Callback`).
 
 from __future__ import annotations
 
-import contextlib
 import io
 import json
 import math
-import multiprocessing
 import os
-import threading
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
-from concurrent.futures import BrokenExecutor, Executor, Future, ProcessPoolExecutor
+from collections.abc import Iterable, Mapping, Sequence
+from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, NamedTuple, Protocol
@@ -44,8 +41,15 @@ import gymnasium as gym
 import numpy as np
 
 from rcnmp_opt import checkpoint
+from rcnmp_opt._evaluation import (
+    EnvSpec,
+    EvaluationError,
+    Evaluator,
+    Outcome,
+    WorkerCrashError,
+    candidate_seed,
+)
 from rcnmp_opt.base import BaseOptimizer, Candidate
-from rcnmp_opt.rollout import rollout
 
 __all__ = [
     "BEST_FILE",
@@ -89,18 +93,6 @@ HISTORY_FIELDS: dict[str, str] = {
 """The columns of ``history.jsonl``, in order, with their meaning."""
 
 ResetSeed = Literal["run", "candidate"]
-
-
-class EvaluationError(RuntimeError):
-    """Evaluation could not go on (not a failing rollout, which is told ``failed=True``)."""
-
-
-class WorkerCrashError(EvaluationError):
-    """A worker process of a caller's executor died; names the candidates it took with it."""
-
-    def __init__(self, message: str, candidate_ids: Sequence[int]) -> None:
-        super().__init__(message)
-        self.candidate_ids = list(candidate_ids)
 
 
 class CandidateFailure(NamedTuple):
@@ -200,191 +192,6 @@ class RunResult:
         return self.first_success is not None
 
 
-# ---------------------------------------------------------------------------------- evaluation
-
-
-class _Outcome(NamedTuple):
-    reward: float
-    success: bool
-    info: dict[str, Any]
-    error: str | None
-
-
-@dataclass(frozen=True)
-class _EnvSpec:
-    """How a worker builds its environment; ``key`` tells runs apart in a reused worker."""
-
-    key: str
-    env_id: str
-    kwargs: dict[str, Any]
-
-
-_local = threading.local()  # per thread (thread pools) and per process (process pools)
-
-
-def _worker_env(spec: _EnvSpec) -> Any:
-    cached = getattr(_local, "env", None)
-    if cached is not None and cached[0] == spec.key:
-        return cached[1]
-    if cached is not None:
-        with contextlib.suppress(Exception):
-            cached[1].close()
-    import rcnmp_opt  # noqa: F401  (registers the rcnmp/... ids in a fresh worker)
-
-    env = gym.make(spec.env_id, **spec.kwargs)
-    _local.env = (spec.key, env)
-    return env
-
-
-def _worker_init(spec: _EnvSpec) -> None:
-    """Process-pool initializer: build the worker's environment once."""
-    _worker_env(spec)
-
-
-def _worker_evaluate(spec: _EnvSpec, trajectory: np.ndarray, reset_seed: int) -> _Outcome:
-    return _evaluate_one(_worker_env(spec), trajectory, reset_seed)
-
-
-def _evaluate_one(env: Any, trajectory: np.ndarray, reset_seed: int) -> _Outcome:
-    try:
-        r = rollout(env, trajectory, seed=reset_seed)
-    except Exception as exc:  # a failing rollout is told failed, not raised
-        return _Outcome(math.nan, False, {}, f"{type(exc).__name__}: {exc}")
-    if not math.isfinite(r.reward):
-        return _Outcome(math.nan, False, r.info, f"non-finite reward {r.reward}")
-    return _Outcome(r.reward, r.success, r.info, None)
-
-
-def _item(value: Any) -> Any:
-    return value.item() if isinstance(value, np.ndarray) and value.ndim == 0 else value
-
-
-def _evaluate_batched(env: Any, trajs: np.ndarray, reset_seed: int) -> list[_Outcome] | None:
-    """All candidates through the environment's ``score``; None when it raised (the caller then
-    evaluates one by one, to tell which candidate failed)."""
-    try:
-        env.reset(seed=reset_seed)
-        rewards, infos = env.unwrapped.score(trajs)
-    except Exception:
-        return None
-    out = []
-    for i, r in enumerate(np.asarray(rewards, dtype=np.float64)):
-        info = {k: _item(np.asarray(v)[i]) for k, v in infos.items()}
-        if math.isfinite(r):
-            out.append(_Outcome(float(r), bool(info.get("success", False)), info, None))
-        else:
-            out.append(_Outcome(math.nan, False, info, f"non-finite reward {r}"))
-    return out
-
-
-class _Evaluator:
-    """Evaluates a generation: batched ``score``, one by one, or through an executor."""
-
-    def __init__(
-        self,
-        env: Any,
-        spec: _EnvSpec | None,
-        executor: Executor | None,
-        workers: int,
-    ) -> None:
-        self.env, self.spec = env, spec
-        self.executor, self.workers = executor, workers
-        self._owned: ProcessPoolExecutor | None = None
-        self.batched = (
-            executor is None
-            and workers == 1
-            and callable(getattr(getattr(env, "unwrapped", env), "score", None))
-        )
-
-    # Worker processes are started by forkserver where available (as stable-baselines3 does):
-    # a forked copy of a process that runs torch threads is not safe.
-    def _pool(self) -> ProcessPoolExecutor:
-        if self._owned is None:
-            methods = multiprocessing.get_all_start_methods()
-            ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
-            self._owned = ProcessPoolExecutor(
-                self.workers, mp_context=ctx, initializer=_worker_init, initargs=(self.spec,)
-            )
-        return self._owned
-
-    def _restart(self) -> None:
-        if self._owned is not None:
-            self._owned.shutdown(wait=True, cancel_futures=True)
-            self._owned = None
-
-    def close(self) -> None:
-        if self._owned is not None:
-            self._owned.shutdown(wait=False, cancel_futures=True)
-            self._owned = None
-
-    def __call__(self, candidates: Sequence[Candidate], seeds: Sequence[int]) -> list[_Outcome]:
-        trajs = [np.asarray(c.trajectory) for c in candidates]
-        if self.executor is None and self.workers == 1:
-            if self.batched and len(set(seeds)) == 1:
-                out = _evaluate_batched(self.env, np.stack(trajs), seeds[0])
-                if out is not None:
-                    return out
-            return [_evaluate_one(self.env, t, s) for t, s in zip(trajs, seeds, strict=True)]
-        executor = self.executor if self.executor is not None else self._pool()
-        return self._through(executor, candidates, trajs, seeds)
-
-    def _through(
-        self,
-        executor: Executor,
-        candidates: Sequence[Candidate],
-        trajs: list[np.ndarray],
-        seeds: Sequence[int],
-    ) -> list[_Outcome]:
-        futures: list[Future[_Outcome]] = [
-            executor.submit(_worker_evaluate, self.spec, t, s)
-            for t, s in zip(trajs, seeds, strict=True)
-        ]
-        results: list[_Outcome | None] = [None] * len(futures)
-        broken: list[int] = []
-        for i, fut in enumerate(futures):
-            try:
-                results[i] = fut.result()
-            except BrokenExecutor:
-                broken.append(i)
-            except Exception as exc:
-                raise EvaluationError(
-                    f"evaluating candidate {candidates[i].id} failed in the executor: "
-                    f"{type(exc).__name__}: {exc}"
-                ) from exc
-        if broken:
-            ids = [candidates[i].id for i in broken]
-            if self._owned is None:  # the caller's executor: we cannot rebuild it
-                raise WorkerCrashError(
-                    f"a worker process died while evaluating candidate(s) "
-                    f"{', '.join(map(str, ids))} (the executor is broken)",
-                    ids,
-                )
-            # Our pool: retry the candidates that were in flight one at a time in a fresh pool,
-            # so the one that kills its worker is identified (and told failed) and the rest count.
-            for i in broken:
-                self._restart()
-                try:
-                    results[i] = (
-                        self._pool()
-                        .submit(_worker_evaluate, self.spec, trajs[i], seeds[i])
-                        .result()
-                    )
-                except BrokenExecutor:
-                    results[i] = _Outcome(
-                        math.nan,
-                        False,
-                        {},
-                        f"the worker process died while evaluating candidate {candidates[i].id}",
-                    )
-            self._restart()
-        return [r for r in results if r is not None]
-
-
-def candidate_seed(run_seed: int, candidate_id: int) -> int:
-    """The ``reset`` seed of a candidate under ``reset_seed="candidate"`` (a 32-bit int)."""
-    return int(np.random.SeedSequence([int(run_seed), int(candidate_id)]).generate_state(1)[0])
-
-
 # ---------------------------------------------------------------------------------- files
 
 
@@ -431,11 +238,29 @@ def _save_array(path: Path, array: np.ndarray) -> None:
     checkpoint.atomic_write_bytes(path, buf.getvalue())
 
 
+def _scalar_infos(outcomes: Sequence[Outcome]) -> dict[str, np.ndarray]:
+    """``info_<key>`` arrays (N,) of the info entries that are numbers or bools in every rollout
+    that did not fail (failed rollouts: NaN, or False for bools)."""
+    ok = [o.info for o in outcomes if o.error is None]
+    out: dict[str, np.ndarray] = {}
+    for key in ok[0] if ok else ():
+        values = [i.get(key) for i in ok]
+        if all(isinstance(v, (bool, np.bool_)) for v in values):
+            out[f"info_{key}"] = np.array(
+                [o.error is None and bool(o.info.get(key)) for o in outcomes], dtype=bool
+            )
+        elif all(isinstance(v, (int, float, np.integer, np.floating)) for v in values):
+            out[f"info_{key}"] = np.array(
+                [float(o.info[key]) if o.error is None else np.nan for o in outcomes]
+            )
+    return out
+
+
 def _save_population(
     path: Path,
     generation: int,
     candidates: Sequence[Candidate],
-    outcomes: Sequence[_Outcome],
+    outcomes: Sequence[Outcome],
 ) -> None:
     trajs = np.stack([np.asarray(c.trajectory) for c in candidates])
     executed = np.full(trajs.shape, np.nan)
@@ -443,9 +268,8 @@ def _save_population(
         e = o.info.get("executed")
         if e is not None and np.shape(e) == trajs.shape[1:]:
             executed[i] = e
-    buf = io.BytesIO()
-    np.savez(
-        buf,
+    arrays: dict[str, Any] = dict(
+        _scalar_infos(outcomes),
         generation=np.int64(generation),
         ids=np.array([c.id for c in candidates], dtype=np.int64),
         origins=np.array([c.origin for c in candidates], dtype=str),
@@ -455,6 +279,8 @@ def _save_population(
         success=np.array([o.success for o in outcomes], dtype=bool),
         failed=np.array([o.error is not None for o in outcomes], dtype=bool),
     )
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
     checkpoint.atomic_write_bytes(path, buf.getvalue())
 
 
@@ -509,6 +335,14 @@ def _check_same_run(old: dict[str, Any], new: dict[str, Any], where: Path) -> No
                 f"cannot resume {where}: its {key} is {old.get(key)!r}, this run's is "
                 f"{new.get(key)!r}"
             )
+    a, b = old.get("settings", {}), new.get("settings", {})
+    differ = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    if differ:
+        k = differ[0]
+        raise ValueError(
+            f"cannot resume {where}: setting {k!r} is {a.get(k)!r} there, {b.get(k)!r} here"
+            + (f" (also differ: {', '.join(differ[1:])})" if differ[1:] else "")
+        )
 
 
 def optimize(
@@ -545,7 +379,8 @@ def optimize(
         workers: with no executor, N > 1 evaluates through a process pool of N workers, each
             building its environment once. Results keep candidate order: history does not
             depend on N.
-        resume: continue the run in ``out`` from its checkpoint (a fresh run if it has none).
+        resume: continue the run in ``out`` from its checkpoint (a fresh run if it has none);
+            without ``settings``, the run's own; with them, they must match.
         env_kwargs: keyword arguments of ``gym.make`` (with an id only).
         settings: config overrides when ``optimizer`` is a name.
         reset_seed: ``"run"`` (every rollout resets with the run seed: one fixed task) or
@@ -590,11 +425,12 @@ def optimize(
             (out_dir / f).exists() for f in (HISTORY_FILE, CHECKPOINT_FILE, CONFIG_FILE)
         ):
             raise FileExistsError(
-                f"{out_dir} already holds a run; resume it (resume=True) or choose another folder"
+                f"{out_dir} already holds a run; resume it (resume=True, or --resume) or "
+                "choose another folder"
             )
 
     env_obj, env_id, kwargs, owns_env = _resolve_env(env, env_kwargs)
-    evaluator: _Evaluator | None = None
+    evaluator: Evaluator | None = None
     try:
         if seed is None and ckpt_state is not None:
             seed = int(ckpt_state["runner"]["seed"])
@@ -606,6 +442,8 @@ def optimize(
         if isinstance(optimizer, str):
             from rcnmp_opt.algorithms import make_optimizer
 
+            if not settings and ckpt_state is not None:  # resume: the run's own settings
+                settings = ckpt_state["config"].get("overrides") or {}
             opt = make_optimizer(optimizer, env_obj, seed=seed, settings=settings)
         elif isinstance(optimizer, BaseOptimizer):
             opt = optimizer
@@ -644,8 +482,12 @@ def optimize(
                     "parallel evaluation builds one environment per worker from an id: pass an "
                     "environment id (or one made with gym.make)"
                 )
-            spec = _EnvSpec(f"{os.getpid()}-{id(run)}-{time.time_ns()}", env_id, kwargs)
-        evaluator = _Evaluator(env_obj, spec, executor, int(workers))
+            key = f"{os.getpid()}-{id(run)}-{time.time_ns()}"
+            if isinstance(env, str):
+                spec = EnvSpec(key, env, kwargs)
+            else:  # rebuilt from its spec, entry point included (an id may need a module import)
+                spec = EnvSpec(key, env_obj.spec, {})
+        evaluator = Evaluator(env_obj, spec, executor, int(workers))
         _call(cbs, "on_start", run.start_info(notes))
         stop = run.loop(evaluator, cbs, reset_seed)
         result = run.result(stop, notes, resumed=ckpt_state is not None)
@@ -687,7 +529,6 @@ class _Run:
         assert self.out is not None
         r = state["runner"]
         self.opt.load_state_dict(state["optimizer"])
-        _refit_derived_state(self.opt)
         self.generation = int(r["generation"])
         self.evaluations = int(r["evaluations"])
         self.best_reward = float(r["best_reward"])
@@ -745,7 +586,7 @@ class _Run:
             self.config, self.budget, self.evaluations, self.generation, list(self.history), notes
         )
 
-    def loop(self, evaluate: _Evaluator, cbs: list[Any], reset_seed: ResetSeed) -> dict[str, Any]:
+    def loop(self, evaluate: Evaluator, cbs: list[Any], reset_seed: ResetSeed) -> dict[str, Any]:
         population = getattr(self.opt.config, "population_size", None)
         while True:
             if self.evaluations >= self.budget:
@@ -765,7 +606,7 @@ class _Run:
             if any(r is False for r in _call(cbs, "on_generation", event)):
                 return {"callback": True}
 
-    def _record(self, candidates: list[Candidate], outcomes: list[_Outcome]) -> GenerationEvent:
+    def _record(self, candidates: list[Candidate], outcomes: list[Outcome]) -> GenerationEvent:
         failed = np.array([o.error is not None for o in outcomes], dtype=bool)
         rewards = np.array([o.reward for o in outcomes], dtype=np.float64)
         infos = [o.info if o.error is None else {"error": o.error} for o in outcomes]
@@ -830,17 +671,3 @@ class _Run:
             notes=notes,
             wall_time=self._elapsed(),
         )
-
-
-def _refit_derived_state(optimizer: BaseOptimizer) -> None:
-    """Recompute state an optimizer derives from its restored state but does not restore.
-
-    ``RCNMPOptimizer.load_state_dict`` leaves out its trajectory normalizer (fitted from the
-    replay buffer in ``_train``), so a restored optimizer cannot ``ask``. Refit it from the
-    restored buffer, which gives the very arrays the uninterrupted run holds. Remove once
-    ``RCNMPOptimizer._load_algo_state`` does it.
-    """
-    fit: Callable[[], None] | None = getattr(optimizer, "_fit_normalizer", None)
-    buffer = getattr(optimizer, "buffer", None)
-    if fit is not None and buffer is not None and len(buffer):
-        fit()

@@ -1,0 +1,292 @@
+"""The runner: files and their schema, parallel evaluation, failures, resume, callbacks."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import rcnmp_opt
+from rcnmp_opt import checkpoint
+from rcnmp_opt.algorithms import (
+    UnknownAlgorithmError,
+    UnknownSettingError,
+    make_optimizer,
+    parse_setting,
+    parse_settings,
+)
+from rcnmp_opt.baselines.cmaes import CMAES
+from rcnmp_opt.envs.bottle2d import BottlePassing2DEnv
+from rcnmp_opt.runner import (
+    HISTORY_FIELDS,
+    RUN_FORMAT,
+    WorkerCrashError,
+    candidate_seed,
+    optimize,
+    read_history,
+)
+
+ENV = "rcnmp/BottlePassing2D-v0"
+TINY_RCNMP = dict(
+    population_size=20,
+    encoder_layers=(16,),
+    decoder_layers=(16,),
+    train_steps_first=20,
+    train_steps=20,
+)
+
+
+def _strip(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]
+
+
+def _history(folder: Path) -> list[dict[str, Any]]:
+    rows, torn = read_history(folder / "history.jsonl")
+    assert torn is None
+    return rows
+
+
+# ------------------------------------------------------------------------------ test helpers
+
+
+class CrashEnv(BottlePassing2DEnv):
+    """Kills its process when asked to execute a constant trajectory (a simulator crash)."""
+
+    def _execute(self, trajectory: np.ndarray) -> tuple[float, dict[str, Any]]:
+        if np.all(trajectory == trajectory[0]):
+            os._exit(3)
+        return super()._execute(trajectory)
+
+
+if "rcnmp_test/Crash-v0" not in gym.registry:
+    gym.register("rcnmp_test/Crash-v0", entry_point=f"{__name__}:CrashEnv")
+# Workers import this module by name to find the id (tests/ is on their sys.path).
+CRASH_ENV = f"{__name__}:rcnmp_test/Crash-v0"
+
+
+class Sabotaged(CMAES):
+    """CMA-ES whose candidate ``bad_id`` carries ``bad_value`` everywhere (NaN: step raises)."""
+
+    bad_id = 3
+    bad_value = float("nan")
+
+    def ask(self, n: int | None = None) -> list[rcnmp_opt.Candidate]:
+        cands = super().ask(n)
+        out = []
+        for c in cands:
+            if c.id == self.bad_id:
+                bad = np.full_like(np.asarray(c.trajectory), self.bad_value)
+                c = dataclasses.replace(c, trajectory=bad)
+            out.append(c)
+        return out
+
+
+# ------------------------------------------------------------------------------ files
+
+
+def test_run_folder_has_the_documented_files(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    res = optimize(ENV, "cmaes", budget=50, seed=0, out=out)
+    assert res.evaluations == 50 and res.generations == 3  # 20 + 20 + 10: the last one is cut
+    assert res.stop == {"budget": 50}
+
+    rows = _history(out)
+    assert [list(r) for r in rows] == [list(HISTORY_FIELDS)] * 3
+    assert [r["evaluations"] for r in rows] == [20, 40, 50]
+    assert [r["generation"] for r in rows] == [0, 1, 2]
+    best = [r["best_reward"] for r in rows]
+    assert best == sorted(best) and best[-1] == pytest.approx(res.best_reward)
+    assert all(0.0 <= r["success_rate"] <= 1.0 and r["failed"] == 0 for r in rows)
+
+    config = json.loads((out / "config.json").read_text())
+    assert config["algorithm"] == "cmaes" and config["seed"] == 0 and config["budget"] == 50
+    assert config["env"] == {"id": ENV, "kwargs": {}}
+    assert config["settings"]["sigma0"] == 0.1 and "population_size" in config["settings"]
+    assert config["package_version"] == checkpoint.package_version()
+
+    best_traj = np.load(out / "best.npy")
+    assert best_traj.shape == (200, 2) and np.array_equal(best_traj, res.best_trajectory)
+    with np.load(out / "population.npz") as pop:
+        assert pop["trajectories"].shape == (10, 200, 2)
+        assert pop["executed"].shape == (10, 200, 2) and np.isfinite(pop["executed"]).all()
+        assert pop["rewards"].shape == (10,) and int(pop["generation"]) == 2
+        assert pop["info_crossed"].dtype == bool and pop["info_length"].shape == (10,)
+    state = checkpoint.load(out / "checkpoint.pt")
+    assert state["format"] == RUN_FORMAT and state["runner"]["evaluations"] == 50
+
+
+def test_an_existing_run_folder_is_not_overwritten(tmp_path: Path) -> None:
+    optimize(ENV, "cmaes", budget=20, seed=0, out=tmp_path)
+    with pytest.raises(FileExistsError, match="resume"):
+        optimize(ENV, "cmaes", budget=20, seed=0, out=tmp_path)
+
+
+def test_env_kwargs_and_env_objects() -> None:
+    res = optimize("rcnmp/ViaPoints-v0", "cmaes", budget=20, seed=1, env_kwargs={"n_points": 2})
+    env = gym.make("rcnmp/ViaPoints-v0", n_points=2)
+    res2 = optimize(env, CMAES.from_env(env, seed=1), budget=20)  # seed: the optimizer's
+    assert _strip(res.history) == _strip(res2.history)
+    with pytest.raises(ValueError, match="env_kwargs"):
+        optimize(env, "cmaes", budget=20, env_kwargs={"n_points": 2})
+
+
+# ------------------------------------------------------------------------------ parallel
+
+
+def test_workers_and_executors_do_not_change_results(tmp_path: Path) -> None:
+    one = optimize(ENV, "cmaes", budget=40, seed=2, out=tmp_path / "w1")
+    two = optimize(ENV, "cmaes", budget=40, seed=2, out=tmp_path / "w2", workers=2)
+    with ThreadPoolExecutor(2) as pool:
+        threads = optimize(ENV, "cmaes", budget=40, seed=2, executor=pool)
+    assert _strip(_history(tmp_path / "w1")) == _strip(_history(tmp_path / "w2"))
+    assert _strip(one.history) == _strip(threads.history)
+    assert np.array_equal(two.best_trajectory, one.best_trajectory)
+    for key in ("executed", "rewards"):
+        with (
+            np.load(tmp_path / "w1/population.npz") as a,
+            np.load(tmp_path / "w2/population.npz") as b,
+        ):
+            assert np.array_equal(a[key], b[key])
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_rollout_that_raises_is_told_failed_and_reported(workers: int) -> None:
+    env = gym.make(ENV)
+    events = []
+    res = optimize(
+        env, Sabotaged.from_env(env, seed=0), budget=40, workers=workers, callbacks=[events.append]
+    )
+    assert res.evaluations == 40
+    assert [(f.generation, f.candidate_id) for f in res.failures] == [(0, 3)]
+    assert "ValueError" in res.failures[0].error and "NaN" in res.failures[0].error
+    row = res.history[0]
+    assert row["failed"] == 1 and row["failed_ids"] == [3]
+    assert events[0].failed.tolist() == [i == 3 for i in range(20)]
+    assert np.isnan(events[0].rewards[3]) and "error" in events[0].infos[3]
+    assert np.isfinite(res.best_reward)
+
+
+def test_a_worker_that_dies_is_reported_with_its_candidate() -> None:
+    env = gym.make(CRASH_ENV)
+    opt = Sabotaged.from_env(env, seed=0)
+    opt.bad_id, opt.bad_value = 5, 0.5  # a constant trajectory kills CrashEnv's process
+    res = optimize(env, opt, budget=40, workers=2)
+    assert res.evaluations == 40
+    assert [f.candidate_id for f in res.failures] == [5]
+    assert "died" in res.failures[0].error and "candidate 5" in res.failures[0].error
+    assert res.history[0]["failed_ids"] == [5] and res.history[1]["failed"] == 0
+
+    opt = Sabotaged.from_env(env, seed=0)
+    opt.bad_id, opt.bad_value = 5, 0.5
+    with ProcessPoolExecutor(2) as pool, pytest.raises(WorkerCrashError) as info:
+        optimize(env, opt, budget=40, executor=pool)
+    assert 5 in info.value.candidate_ids and "5" in str(info.value)
+
+
+# ------------------------------------------------------------------------------ resume
+
+
+@pytest.mark.parametrize(
+    ("algo", "settings"), [("rcnmp", TINY_RCNMP), ("cmaes", {"population_size": 10})]
+)
+def test_resume_gives_the_uninterrupted_run(tmp_path: Path, algo: str, settings: dict) -> None:
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    optimize(ENV, algo, budget=80, seed=3, out=full, settings=settings)
+    # Interrupted after generation 1 was checkpointed; generation 2's row was appended whole
+    # before the kill, and a torn line after it.
+    optimize(
+        ENV,
+        algo,
+        budget=80,
+        seed=3,
+        out=cut,
+        settings=settings,
+        callbacks=[lambda e: e.row["generation"] < 1],
+    )
+    rows_full = _history(full)
+    with open(cut / "history.jsonl", "ab") as f:
+        f.write((json.dumps(rows_full[2]) + "\n").encode() + b'{"generation": 3, "evalua')
+    res = optimize(ENV, algo, budget=80, out=cut, settings=settings, resume=True)
+    assert res.resumed and any("torn" in n for n in res.notes)
+    assert any("after the checkpoint" in n for n in res.notes)
+    assert _strip(_history(cut)) == _strip(rows_full)
+    assert np.array_equal(np.load(cut / "best.npy"), np.load(full / "best.npy"))
+    with np.load(cut / "population.npz") as a, np.load(full / "population.npz") as b:
+        assert np.array_equal(a["trajectories"], b["trajectories"])
+
+
+def test_resume_refuses_another_run(tmp_path: Path) -> None:
+    optimize(ENV, "cmaes", budget=20, seed=0, out=tmp_path, settings={"sigma0": 0.2})
+    with pytest.raises(ValueError, match="seed"):
+        optimize(ENV, "cmaes", budget=40, seed=1, out=tmp_path, resume=True)
+    with pytest.raises(ValueError, match="algorithm"):
+        optimize(ENV, "reps", budget=40, seed=0, out=tmp_path, resume=True)
+    with pytest.raises(ValueError, match=r"'sigma0' is 0\.2 there, 0\.3 here"):
+        optimize(ENV, "cmaes", budget=40, out=tmp_path, resume=True, settings={"sigma0": 0.3})
+    # Without seed and settings: the run's own; a larger budget extends it.
+    res = optimize(ENV, "cmaes", budget=40, out=tmp_path, resume=True)
+    assert res.evaluations == 40 and res.seed == 0
+    assert json.loads((tmp_path / "config.json").read_text())["settings"]["sigma0"] == 0.2
+
+
+# ------------------------------------------------------------------------------ callbacks
+
+
+def test_callbacks_see_every_generation_and_can_stop() -> None:
+    class Recorder:
+        def __init__(self) -> None:
+            self.calls: list[str] = []
+
+        def on_start(self, run: Any) -> None:
+            self.calls.append(f"start {run.budget}")
+
+        def on_generation(self, event: Any) -> bool:
+            self.calls.append(f"gen {event.row['generation']} {len(event.candidates)}")
+            assert event.rewards.shape == (len(event.candidates),) == (len(event.infos),)
+            return event.row["generation"] < 1
+
+        def on_end(self, result: Any) -> None:
+            self.calls.append(f"end {result.evaluations}")
+
+    rec = Recorder()
+    res = optimize(ENV, "cmaes", budget=100, seed=0, callbacks=[rec])
+    assert rec.calls == ["start 100", "gen 0 20", "gen 1 20", "end 40"]
+    assert res.stop == {"callback": True}
+
+
+def test_candidate_reset_seeds() -> None:
+    assert candidate_seed(0, 5) == candidate_seed(0, 5) != candidate_seed(0, 6)
+    a = optimize("rcnmp/ViaPoints-v0", "cmaes", budget=20, seed=0, reset_seed="candidate")
+    b = optimize("rcnmp/ViaPoints-v0", "cmaes", budget=20, seed=0, reset_seed="candidate")
+    assert _strip(a.history) == _strip(b.history)
+
+
+# ------------------------------------------------------------------------------ algorithms
+
+
+def test_algorithm_registry_and_settings() -> None:
+    env = gym.make(ENV)
+    opt = make_optimizer("reps", env, seed=0, settings={"n_basis": 5})
+    assert opt.algorithm == "reps" and opt.config.n_basis == 5
+    with pytest.raises(UnknownAlgorithmError, match=r"'nope'.*rcnmp, reps"):
+        make_optimizer("nope", env)
+    with pytest.raises(UnknownSettingError, match=r"'sigma'.*valid settings:.*sigma0"):
+        make_optimizer("cmaes", env, settings={"sigma": 0.2})
+    assert parse_setting("encoder_layers=[32, [1, 2]]") == ("encoder_layers", (32, (1, 2)))
+    assert parse_settings(["a=1", "b=true", "c=x y", "d=null"]) == {
+        "a": 1,
+        "b": True,
+        "c": "x y",
+        "d": None,
+    }
+    with pytest.raises(ValueError, match="key=value"):
+        parse_setting("novalue")
+    with pytest.raises(ValueError, match="twice"):
+        parse_settings(["a=1", "a=2"])
