@@ -539,6 +539,9 @@ class _Run:
         self.failures = [CandidateFailure(int(g), int(c), str(e)) for g, c, e in r["failures"]]
         self.wall_offset = float(r["wall_time"])
         notes = [f"resumed from the checkpoint after generation {self.generation - 1}"]
+        for stale in sorted(self.out.glob(".*.tmp")):  # a write the crash interrupted
+            stale.unlink()
+            notes.append(f"removed {stale.name}, a file write interrupted by the crash")
         path = self.out / HISTORY_FILE
         rows, torn = read_history(path) if path.is_file() else ([], None)
         if torn is not None:
