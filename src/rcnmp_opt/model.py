@@ -5,6 +5,9 @@
   log-variance of the latent ``z``.
 - Decoder: an MLP maps ``(z, t, r)`` to the mean and standard deviation (softplus plus a floor) of
   ``y_t``. ``z`` may differ per time point, which is how crossover decodes (temporal blending).
+- Time features (not in the paper, off by default): ``t`` can be given to both networks together
+  with ``time_features`` Gaussian bumps centred evenly on ``[0, 1]``; a ReLU MLP fed the bare
+  scalar ``t`` needs many steps to bend its output in time, bumps make that a linear readout.
 - Loss: Gaussian negative log-likelihood of the targets plus ``beta * KL(q(z | O, r) || N(0, I))``
   (paper eq. 2).
 
@@ -63,6 +66,9 @@ class RCNMP(nn.Module):
         encoder_layers: hidden sizes of the shared observation encoder.
         decoder_layers: hidden sizes of the decoder.
         std_floor: lower bound added to the predicted standard deviation (trajectory units).
+        time_features: Gaussian bumps of ``t`` added to the networks' time input (0: the bare
+            ``t`` only, as in the paper); bump ``k`` is ``exp(-(t - c_k)^2 / (2 w^2))`` with
+            centres ``c_k`` evenly on [0, 1] and ``w`` their spacing.
 
     >>> model = RCNMP(dim=2, latent_dim=4, encoder_layers=(16,), decoder_layers=(16,))
     >>> z = torch.zeros(3, 4)
@@ -78,19 +84,34 @@ class RCNMP(nn.Module):
         encoder_layers: Sequence[int] = (128, 128, 64, 32, 16),
         decoder_layers: Sequence[int] = (128, 128, 64, 32),
         std_floor: float = 1e-3,
+        time_features: int = 0,
     ) -> None:
         super().__init__()
         if dim < 1 or latent_dim < 1:
             raise ValueError(f"dim and latent_dim must be positive, got {dim}, {latent_dim}")
+        if time_features < 0 or time_features == 1:
+            raise ValueError(f"time_features must be 0 or at least 2, got {time_features}")
         if not encoder_layers or not decoder_layers:
             raise ValueError("encoder_layers and decoder_layers need at least one hidden layer")
         self.dim, self.latent_dim, self.std_floor = dim, latent_dim, std_floor
-        self.encoder = _mlp([2 + dim, *encoder_layers])
+        self.time_features = time_features
+        n_t = 1 + time_features
+        self.encoder = _mlp([1 + n_t + dim, *encoder_layers])
         self.mean_head = nn.Linear(encoder_layers[-1], latent_dim)
         self.logvar_head = nn.Linear(encoder_layers[-1], latent_dim)
         self.decoder = nn.Sequential(
-            _mlp([latent_dim + 2, *decoder_layers]), nn.Linear(decoder_layers[-1], 2 * dim)
+            _mlp([latent_dim + 1 + n_t, *decoder_layers]), nn.Linear(decoder_layers[-1], 2 * dim)
         )
+
+    def _time(self, t: torch.Tensor) -> torch.Tensor:
+        """Time input (..., 1) -> (..., 1 + time_features): ``t`` and its Gaussian bumps."""
+        if not self.time_features:
+            return t
+        # computed here, not stored: a buffer would be left uninitialized by ``to_empty``
+        centres = torch.linspace(0.0, 1.0, self.time_features, device=t.device, dtype=t.dtype)
+        width = 1.0 / (self.time_features - 1)
+        bumps = torch.exp(-0.5 * ((t - centres) / width) ** 2)
+        return torch.cat([t, bumps], dim=-1)
 
     def encode(
         self,
@@ -106,7 +127,7 @@ class RCNMP(nn.Module):
             obs_mask: (B, n), which observations count (default: all).
         """
         r = reward[:, None, :].expand(-1, obs_t.shape[1], -1)
-        h = self.encoder(torch.cat([obs_t, r, obs_y], dim=-1))  # (B, n, H)
+        h = self.encoder(torch.cat([self._time(obs_t), r, obs_y], dim=-1))  # (B, n, H)
         if obs_mask is None:
             h = h.mean(dim=1)
         else:
@@ -131,7 +152,7 @@ class RCNMP(nn.Module):
         if z.ndim == 2:
             z = z[:, None, :].expand(-1, n_t, -1)
         r = reward[:, None, :].expand(-1, n_t, -1)
-        out = self.decoder(torch.cat([z, t, r], dim=-1))
+        out = self.decoder(torch.cat([z, self._time(t), r], dim=-1))
         mean, raw_std = out.split(self.dim, dim=-1)
         return mean, F.softplus(raw_std) + self.std_floor
 

@@ -9,9 +9,21 @@ One generation (DESIGN section 3):
 5. the caller executes and scores them (``tell``);
 6. the scored trajectories enter the replay buffer under its retention policy.
 
-Rewards are normalized for the network: the buffer's rewards are mapped affinely onto ``[0, 1]``
-(worst kept reward to 0, best to 1) each generation, so the condition "best reward so far" is
-always 1.0 and the network never sees the raw scale of the task's reward.
+Rewards are normalized for the network: the buffer's rewards are mapped onto ``[0, 1]`` (worst
+kept reward to 0, best to 1) each generation, affinely (the paper) or by rank, so the condition
+"best reward so far" is always 1.0 and the network never sees the raw scale of the task's reward.
+
+Presets: :meth:`RCNMPConfig.paper` and :meth:`RCNMPConfig.via_points_paper` are the published
+method (DESIGN section 3); the defaults (:meth:`RCNMPConfig.bottle`) and
+:meth:`RCNMPConfig.via_points` add the RC-NMP+ changes of issue 8, each a field of its own that
+``benchmarks/ablation.py`` switches on and off:
+
+- ``reward_condition="rank"``: condition on the reward's rank in the buffer, not its value;
+- ``train_elite_share``: a share of every training batch drawn from the buffer's elite;
+- ``latent_sampling="elite"``: latents drawn around the encoder posteriors of the elite;
+- ``mutation_adaptation="one_fifth"``: mutation noise adapted to the generation's success rate;
+- ``replay_keep_elite``: the buffer's best entries are never dropped (an elite archive);
+- ``initial_knots`` / ``initial_noise``: smoother, wider exploration in the first population.
 """
 
 from __future__ import annotations
@@ -34,10 +46,14 @@ __all__ = ["RCNMPConfig", "RCNMPOptimizer"]
 
 @dataclass(frozen=True)
 class RCNMPConfig(BaseConfig):
-    """Every setting of RC-NMP. Defaults: the paper's bottle-passing settings (DESIGN section 3).
+    """Every setting of RC-NMP. Defaults: RC-NMP+ on the paper's bottle-passing settings
+    (DESIGN section 3 plus the changes listed in the module docstring); :meth:`paper` is the
+    published method unchanged.
 
     >>> RCNMPConfig().latent_dim, RCNMPConfig.via_points().latent_dim
     (16, 4)
+    >>> RCNMPConfig.paper().latent_sampling, RCNMPConfig().latent_sampling
+    ('prior', 'elite')
     """
 
     population_size: int = 40
@@ -54,6 +70,11 @@ class RCNMPConfig(BaseConfig):
     """Hidden sizes of the decoder."""
     std_floor: float = 1e-3
     """Floor on the decoder's standard deviation (trajectory units)."""
+    time_features: int = 0
+    """Gaussian bumps of time given to the encoder and decoder besides ``t`` (0: ``t`` alone,
+    the paper; see :class:`~rcnmp_opt.model.RCNMP`). Off by default: with 16 bumps the fit of
+    a generation's 200 steps did not improve measurably, and prior samples covered only 69% of
+    the paper's IV.A demonstrations (82% without)."""
     beta: float = 0.01
     """Weight of the KL term of the loss (paper eq. 2)."""
 
@@ -82,10 +103,28 @@ class RCNMPConfig(BaseConfig):
     device: str = "cpu"
     """Torch device: ``"cpu"``, ``"cuda"`` or ``"auto"`` (CUDA when available)."""
 
+    reward_condition: Literal["value", "rank"] = "rank"
+    """The network's reward input for each buffer entry: ``"value"``, the reward mapped affinely
+    onto [0, 1] (paper); ``"rank"``, its rank in the buffer mapped onto [0, 1] (ties share the
+    mean rank; the best is 1). Ranks keep the conditions evenly spread when one outlier (the
+    straight line's -8.1) would squash every other reward near 1."""
+    elite_count: int = 5
+    """Size of the buffer's elite: the entries whose reward is at least the ``elite_count``-th
+    best (ties included). Used by ``train_elite_share``, ``latent_sampling="elite"``,
+    ``mutation_adaptation="one_fifth"``."""
+    train_elite_share: float = 0.5
+    """Expected share of each training batch drawn from the elite (0: every entry equally
+    likely, the paper). Spends the model's few training steps where the condition 1.0 is."""
+
     # --- population ---------------------------------------------------------------------------
-    latent_sampling: Literal["prior", "posterior"] = "prior"
-    """``"prior"``: ``z ~ N(0, v I)``; ``"posterior"``: around the encoding of the best
-    trajectory, ``z ~ N(mu, var + posterior_variance_add)``."""
+    latent_sampling: Literal["prior", "posterior", "elite"] = "elite"
+    """``"prior"``: ``z ~ N(0, v I)`` (paper, bottle); ``"posterior"``: around the encoding of the
+    best trajectory, ``z ~ N(mu, var + posterior_variance_add)`` (paper, via points);
+    ``"elite"``: each latent around the posterior of an elite entry drawn at random,
+    ``z ~ N(mu_i, (elite_latent_scale * std_i)^2)``, so decoding reproduces (and crossover
+    recombines) the best trajectories instead of averaging the prior's wide region."""
+    elite_latent_scale: float = 1.0
+    """Latent noise around an elite posterior, in units of its standard deviation."""
     prior_variance_max: float = 10.0
     """Prior sampling variance ``v = min(generation + 1, prior_variance_max)`` (paper: 10)."""
     posterior_variance_add: float = 14.0
@@ -102,13 +141,24 @@ class RCNMPConfig(BaseConfig):
     """Linear decay of the noise per generation: ``max(min, sigma - decay * generation)``."""
     mutation_min: float = 0.01
     """Smallest mutation noise."""
-    mutation_knots: int = 20
+    mutation_adaptation: Literal["schedule", "one_fifth"] = "one_fifth"
+    """``"schedule"``: the noise follows :meth:`mutation_scale` (paper); ``"one_fifth"``:
+    Rechenberg's 1/5th success rule on the generation's candidates, ``sigma *= exp(
+    mutation_adaptation_rate * (p - 0.2) / 0.8)`` with ``p`` the share that beat the elite's
+    worst reward, kept in ``[mutation_min, mutation_sigma]``."""
+    mutation_adaptation_rate: float = 0.5
+    """Log-step of the 1/5th rule when every candidate succeeds (``-rate / 4`` when none does)."""
+    mutation_knots: int = 8
     """Noise knots spread over the horizon (paper: 20)."""
-    mutation_degree: int = 5
+    mutation_degree: int = 3
     """Spline degree of the noise (paper: 5 for the bottle task, 3 for via points)."""
-    initial_noise: float | None = None
+    initial_noise: float | None = 0.15
     """Noise of the first population's variants of the initial trajectories (None: the
     generation-0 mutation noise)."""
+    initial_knots: int | None = 6
+    """Noise knots of the first population (None: ``mutation_knots``). Fewer knots give smoother,
+    larger detours: with 6 knots 3% of the straight line's variants pass the bottles, with 20
+    almost none (sigma 0.15)."""
 
     # --- replay buffer -------------------------------------------------------------------------
     replay_keep_last: int = 10
@@ -117,6 +167,9 @@ class RCNMPConfig(BaseConfig):
     """Best new trajectories added each generation."""
     replay_keep_random: int | None = 2
     """Other new trajectories added at random each generation (None: all of them)."""
+    replay_keep_elite: int = 5
+    """The buffer's ``replay_keep_elite`` best entries are never dropped (0: only the best, the
+    paper), so the elite is not forgotten after ``replay_keep_last`` generations."""
     replay_capacity: int = 1000
     """Hard bound on the buffer size."""
 
@@ -124,7 +177,13 @@ class RCNMPConfig(BaseConfig):
         super().__post_init__()
         for name in ("latent_dim", "obs_max", "n_targets", "batch_size", "mutation_knots"):
             _positive_int(self, name)
-        for name in ("train_steps", "train_steps_first", "replay_keep_last", "replay_keep_best"):
+        for name in (
+            "train_steps",
+            "train_steps_first",
+            "replay_keep_last",
+            "replay_keep_best",
+            "replay_keep_elite",
+        ):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
@@ -133,6 +192,31 @@ class RCNMPConfig(BaseConfig):
                 f"replay_keep_random must be >= 0 or None, got {self.replay_keep_random}"
             )
         _positive_int(self, "replay_capacity")
+        _positive_int(self, "elite_count")
+        if self.time_features != 0:
+            _positive_int(self, "time_features")
+            if self.time_features < 2:
+                raise ValueError(f"time_features must be 0 or >= 2, got {self.time_features}")
+        if self.initial_knots is not None:
+            _positive_int(self, "initial_knots")
+            if not 1 <= self.mutation_degree < self.initial_knots:
+                raise ValueError("mutation_degree must be in [1, initial_knots - 1]")
+        if not 0.0 <= self.train_elite_share <= 1.0:
+            raise ValueError(f"train_elite_share must be in [0, 1], got {self.train_elite_share}")
+        if self.reward_condition not in ("value", "rank"):
+            raise ValueError(
+                f"reward_condition must be 'value' or 'rank', got {self.reward_condition!r}"
+            )
+        if self.mutation_adaptation not in ("schedule", "one_fifth"):
+            raise ValueError(
+                "mutation_adaptation must be 'schedule' or 'one_fifth', "
+                f"got {self.mutation_adaptation!r}"
+            )
+        if self.normalize_trajectories not in ("none", "mean", "best"):
+            raise ValueError(
+                "normalize_trajectories must be 'none', 'mean' or 'best', "
+                f"got {self.normalize_trajectories!r}"
+            )
         object.__setattr__(self, "encoder_layers", tuple(int(x) for x in self.encoder_layers))
         object.__setattr__(self, "decoder_layers", tuple(int(x) for x in self.decoder_layers))
         object.__setattr__(self, "crossover_range", tuple(float(x) for x in self.crossover_range))
@@ -147,7 +231,14 @@ class RCNMPConfig(BaseConfig):
             raise ValueError(f"crossover_range must satisfy 0 < low < high < 1, got {(lo, hi)}")
         if not 0.0 <= self.crossover_fraction <= 1.0:
             raise ValueError(f"crossover_fraction must be in [0, 1], got {self.crossover_fraction}")
-        for name in ("beta", "mutation_sigma", "mutation_decay", "mutation_min"):
+        for name in (
+            "beta",
+            "mutation_sigma",
+            "mutation_decay",
+            "mutation_min",
+            "elite_latent_scale",
+            "mutation_adaptation_rate",
+        ):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)!r}")
         for name in ("learning_rate", "std_floor", "prior_variance_max"):
@@ -157,9 +248,10 @@ class RCNMPConfig(BaseConfig):
             raise ValueError("posterior_variance_add must be non-negative")
         if self.initial_noise is not None and not self.initial_noise >= 0:
             raise ValueError(f"initial_noise must be non-negative, got {self.initial_noise!r}")
-        if self.latent_sampling not in ("prior", "posterior"):
+        if self.latent_sampling not in ("prior", "posterior", "elite"):
             raise ValueError(
-                f"latent_sampling must be 'prior' or 'posterior', got {self.latent_sampling!r}"
+                "latent_sampling must be 'prior', 'posterior' or 'elite', "
+                f"got {self.latent_sampling!r}"
             )
         if not 1 <= self.mutation_degree < self.mutation_knots:
             raise ValueError("mutation_degree must be in [1, mutation_knots - 1]")
@@ -170,32 +262,90 @@ class RCNMPConfig(BaseConfig):
 
     @classmethod
     def bottle(cls, **overrides: Any) -> RCNMPConfig:
-        """The paper's bottle-passing settings (the defaults)."""
+        """RC-NMP+ on the bottle-passing task (the defaults)."""
         return cls.from_overrides(None, **overrides)
 
     @classmethod
+    def paper(cls, **overrides: Any) -> RCNMPConfig:
+        """The published method with the bottle-passing settings (DESIGN section 3, bottle
+        column): raw trajectories, value conditioning, prior latents ``N(0, min(g + 1, 10) I)``,
+        20-knot quintic mutation decaying from 0.1, replay of the last 10 + best + 2 random.
+        Mini-batched training (``learning_rate``, ``train_steps``) is this package's documented
+        replacement for the original's single-sample steps."""
+        return cls.from_overrides(None, **{**_PAPER, **overrides})
+
+    @classmethod
     def via_points(cls, **overrides: Any) -> RCNMPConfig:
-        """The paper's via-point settings (DESIGN section 3, via-points column)."""
+        """RC-NMP+ on the via-point task: :meth:`via_points_paper` with the RC-NMP+ changes;
+        the mutation starts wider (0.2) and the 1/5th rule narrows it as the fit gets precise;
+        the network models deviations from the best trajectory, which it then reproduces
+        almost exactly."""
         preset: dict[str, Any] = dict(
-            population_size=20,
-            latent_dim=4,
-            encoder_layers=(128, 64, 32, 16, 8, 4),
-            decoder_layers=(128, 128),
-            beta=1.0,
-            crossover_range=(0.2, 0.8),
-            mutation_sigma=0.08,
-            mutation_decay=0.0,
-            mutation_min=0.08,
-            mutation_degree=3,
-            latent_sampling="posterior",
-            replay_keep_last=15,
-            replay_keep_random=None,
+            _VIA_POINTS,
+            normalize_trajectories="best",
+            reward_condition="rank",
+            train_elite_share=0.5,
+            latent_sampling="elite",
+            replay_keep_elite=5,
+            mutation_adaptation="one_fifth",
+            mutation_sigma=0.2,
+            mutation_min=0.002,
+            initial_noise=0.3,
+            initial_knots=8,
         )
         return cls.from_overrides(None, **{**preset, **overrides})
+
+    @classmethod
+    def via_points_paper(cls, **overrides: Any) -> RCNMPConfig:
+        """The published method with the via-point settings (DESIGN section 3, via-points
+        column)."""
+        return cls.from_overrides(None, **{**_PAPER, **_VIA_POINTS, **overrides})
 
     def mutation_scale(self, generation: int) -> float:
         """The mutation's noise at ``generation`` (bottle setting: decays linearly to a floor)."""
         return max(self.mutation_min, self.mutation_sigma - self.mutation_decay * generation)
+
+
+_PAPER: dict[str, Any] = dict(
+    normalize_trajectories="none",
+    reward_condition="value",
+    train_elite_share=0.0,
+    latent_sampling="prior",
+    prior_variance_max=10.0,
+    time_features=0,
+    mutation_adaptation="schedule",
+    mutation_sigma=0.1,
+    mutation_decay=0.002,
+    mutation_min=0.01,
+    mutation_knots=20,
+    mutation_degree=5,
+    initial_noise=None,
+    initial_knots=None,
+    replay_keep_last=10,
+    replay_keep_best=1,
+    replay_keep_random=2,
+    replay_keep_elite=0,
+)
+"""Fields of the published method that RC-NMP+ changes (DESIGN section 3, bottle column)."""
+
+_VIA_POINTS: dict[str, Any] = dict(
+    population_size=20,
+    latent_dim=4,
+    encoder_layers=(128, 64, 32, 16, 8, 4),
+    decoder_layers=(128, 128),
+    beta=1.0,
+    crossover_range=(0.2, 0.8),
+    mutation_sigma=0.08,
+    mutation_decay=0.0,
+    mutation_min=0.08,
+    mutation_knots=20,
+    mutation_degree=3,
+    latent_sampling="posterior",
+    posterior_variance_add=14.0,
+    replay_keep_last=15,
+    replay_keep_random=None,
+)
+"""The via-point column of DESIGN section 3 (the rest as in the bottle column)."""
 
 
 @contextmanager
@@ -215,6 +365,16 @@ def torch_threads(n: int | None) -> Iterator[None]:
 def _arrays(evaluations: list[Evaluation]) -> tuple[np.ndarray, np.ndarray]:
     trajs = np.stack([e.candidate.trajectory for e in evaluations])
     return trajs, np.array([e.reward for e in evaluations])
+
+
+def _mean_ranks(r: np.ndarray) -> np.ndarray:
+    """Ranks 0 (worst) to N-1 of ``r`` (N,), ties given their mean rank."""
+    order = np.argsort(r, kind="stable")
+    ranks = np.empty(len(r))
+    ranks[order] = np.arange(len(r), dtype=float)
+    _, inverse, counts = np.unique(r, return_inverse=True, return_counts=True)
+    sums = np.bincount(inverse, weights=ranks)
+    return sums[inverse] / counts[inverse]
 
 
 def _positive_int(config: Any, name: str) -> None:
@@ -264,7 +424,14 @@ class RCNMPOptimizer(BaseOptimizer):
             ("cuda" if torch.cuda.is_available() else "cpu") if c.device == "auto" else c.device
         )
         with torch.device("meta"):  # built without touching torch's global random state
-            model = RCNMP(self.dim, c.latent_dim, c.encoder_layers, c.decoder_layers, c.std_floor)
+            model = RCNMP(
+                self.dim,
+                c.latent_dim,
+                c.encoder_layers,
+                c.decoder_layers,
+                c.std_floor,
+                time_features=c.time_features,
+            )
         self.model = model.to_empty(device="cpu")
         init_weights(self.model, self.torch_rng)
         self.model.to(self.device)
@@ -276,10 +443,15 @@ class RCNMPOptimizer(BaseOptimizer):
             keep_best=c.replay_keep_best,
             keep_random=c.replay_keep_random,
             capacity=c.replay_capacity,
+            keep_top=c.replay_keep_elite,
         )
         self.times = torch.linspace(0.0, 1.0, self.horizon, dtype=torch.float32)
         self.last_loss: dict[str, float] = {}
         self._trained_steps = 0
+        self.mutation_sigma = c.mutation_sigma
+        """Current mutation noise under ``mutation_adaptation="one_fifth"``."""
+        self.success_rate: float | None = None
+        """Share of the last generation's candidates that beat the elite (1/5th rule)."""
 
     @classmethod
     def _env_overrides(cls, env: Any, overrides: dict[str, Any]) -> dict[str, Any]:
@@ -300,7 +472,7 @@ class RCNMPOptimizer(BaseOptimizer):
         n_cross = int(n * c.crossover_fraction) // 2 * 2 if c.crossover and n >= 2 else 0
         n_sample = n - n_cross
         with torch.no_grad():
-            z = self._sample_latents(n_sample + n_cross)
+            z = self._sample_latents(n_sample + n_cross, self.torch_rng)
             cond = torch.ones(len(z), 1, device=self.device)  # best reward so far, normalized
             mean, _ = self.model.decode(z[:n_sample], self.times.to(self.device), cond[:n_sample])
             trajs = [self._denormalize(mean)]
@@ -316,13 +488,11 @@ class RCNMPOptimizer(BaseOptimizer):
                 origins += ["crossover"] * n_cross
         out = np.concatenate(trajs)
         if c.mutation:
-            out = out + self._noise(len(out), c.mutation_scale(self.generation))
+            out = out + self._noise(len(out), self.current_mutation_scale())
             origins = [o + "+mutation" for o in origins]
         return [Proposal(t, o) for t, o in zip(out, origins, strict=True)]
 
-    def sample(
-        self, n: int, *, reward: float = 1.0, variance: float | None = None
-    ) -> np.ndarray:
+    def sample(self, n: int, *, reward: float = 1.0, variance: float | None = None) -> np.ndarray:
         """Decode ``n`` trajectories, shape (n, T, d), from prior latents ``N(0, variance I)``
         conditioned on a normalized ``reward`` (1.0: the best so far; see
         :meth:`normalized_rewards`), without crossover or mutation. ``variance`` defaults to
@@ -346,11 +516,17 @@ class RCNMPOptimizer(BaseOptimizer):
         props = [Proposal(init[i], "init") for i in range(k)]
         if n > k:
             base = init[np.arange(n - k) % len(init)]
-            noisy = base + self._noise(n - k, sigma)
+            noisy = base + self._noise(n - k, sigma, c.initial_knots)
             props += [Proposal(t, "init+mutation") for t in noisy]
         return props
 
-    def _noise(self, n: int, sigma: float) -> np.ndarray:
+    def current_mutation_scale(self) -> float:
+        """The mutation noise of the generation being proposed (trajectory units)."""
+        if self.config.mutation_adaptation == "one_fifth":
+            return self.mutation_sigma
+        return self.config.mutation_scale(self.generation)
+
+    def _noise(self, n: int, sigma: float, n_knots: int | None = None) -> np.ndarray:
         c = self.config
         return smooth_noise(
             self.rng,
@@ -358,26 +534,69 @@ class RCNMPOptimizer(BaseOptimizer):
             self.horizon,
             self.dim,
             sigma,
-            n_knots=c.mutation_knots,
+            n_knots=c.mutation_knots if n_knots is None else n_knots,
             degree=c.mutation_degree,
         )
 
-    def _sample_latents(self, n: int) -> torch.Tensor:
+    def elite_indices(self) -> np.ndarray:
+        """Buffer indices of the elite, best first: every entry whose reward is at least the
+        ``elite_count``-th best (ties included), shape (k,)."""
+        r = self.buffer.rewards
+        if len(r) == 0:
+            return np.empty(0, dtype=int)
+        threshold = np.sort(r)[::-1][min(self.config.elite_count, len(r)) - 1]
+        idx = np.flatnonzero(r >= threshold)
+        return idx[np.argsort(-r[idx], kind="stable")]
+
+    def _sample_latents(self, n: int, generator: torch.Generator) -> torch.Tensor:
+        """``n`` latents (n, L) for decoding at the best reward, drawn with ``generator``."""
         c = self.config
-        eps = torch.randn((n, c.latent_dim), generator=self.torch_rng).to(self.device)
+        eps = torch.randn((n, c.latent_dim), generator=generator).to(self.device)
         if c.latent_sampling == "prior":
             var = min(self.generation + 1.0, c.prior_variance_max)  # paper: N(0, min(g+1, 10) I)
             return eps * var**0.5
+        if c.latent_sampling == "elite":
+            elite = self.elite_indices()
+            pick = torch.randint(len(elite), (n,), generator=generator).numpy()
+            mu, logvar = self.encode_entries(elite[pick], generator)
+            return mu + c.elite_latent_scale * torch.exp(0.5 * logvar) * eps
         best = self.buffer.trajectories[self.buffer.best_index()]
-        idx = torch.randint(self.horizon, (c.obs_max,), generator=self.torch_rng)
+        idx = torch.randint(self.horizon, (c.obs_max,), generator=generator)
         obs_y = self._normalize(best[idx.numpy()], idx.numpy())[None].to(self.device)
         obs_t = self.times[idx][None, :, None].to(self.device)
-        mu, logvar = self.model.encode(obs_t, obs_y, torch.ones(1, 1, device=self.device))
+        with torch.no_grad():
+            mu, logvar = self.model.encode(obs_t, obs_y, torch.ones(1, 1, device=self.device))
         return mu + (logvar.exp() + c.posterior_variance_add).sqrt() * eps
+
+    def encode_entries(
+        self, index: np.ndarray, generator: torch.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Posterior mean and log-variance, each (n, L), of the buffer entries ``index`` (n,),
+        each observed at ``obs_max`` random time points with its own reward condition (as in
+        training, paper eq. 2's ``q(z | O, r)``)."""
+        index = np.asarray(index, dtype=int)
+        T, k = self.horizon, self.config.obs_max
+        t_idx = torch.randint(T, (len(index), k), generator=generator).numpy()  # (n, k)
+        y = self.buffer.trajectories[index[:, None], t_idx]  # (n, k, d)
+        obs_y = self._normalize(y.reshape(-1, self.dim), t_idx.reshape(-1))
+        obs_y = obs_y.reshape(len(index), k, self.dim).to(self.device)
+        obs_t = self.times[torch.as_tensor(t_idx)][..., None].to(self.device)
+        cond = torch.as_tensor(self.normalized_rewards()[index], dtype=torch.float32)
+        with torch.no_grad():
+            return self.model.encode(obs_t, obs_y, cond[:, None].to(self.device))
+
+    def decode(self, z: torch.Tensor, reward: float = 1.0) -> np.ndarray:
+        """Mean trajectories (n, T, d), in trajectory units, decoded from latents ``z`` (n, L)
+        at the normalized ``reward`` condition (1.0: the best so far)."""
+        with torch.no_grad():
+            cond = torch.full((len(z), 1), float(reward), device=self.device)
+            mean, _ = self.model.decode(z.to(self.device), self.times.to(self.device), cond)
+        return self._denormalize(mean)
 
     # ------------------------------------------------------------------ tell
     def _update(self, batch: list[Evaluation]) -> None:
         ok = [e for e in batch if not e.failed]  # failed rollouts are never trained on
+        self._adapt_mutation(batch)
         if len(self.buffer) == 0:  # the demonstrations always enter the buffer (paper III, I)
             demos = [e for e in ok if e.candidate.origin == "init"]
             if demos:
@@ -391,11 +610,34 @@ class RCNMPOptimizer(BaseOptimizer):
         with torch_threads(c.num_threads):
             self._train(c.train_steps_first if self._trained_steps == 0 else c.train_steps)
 
+    def _adapt_mutation(self, batch: list[Evaluation]) -> None:
+        """Rechenberg's 1/5th success rule: a candidate succeeds when it beats the elite's worst
+        reward in the buffer it was proposed from; more than a fifth succeeding widens the
+        noise, fewer narrows it (the generation-0 population, proposed from no buffer, is
+        skipped)."""
+        c = self.config
+        if c.mutation_adaptation != "one_fifth" or len(self.buffer) == 0 or not batch:
+            return
+        threshold = self.buffer.rewards[self.elite_indices()[-1]]
+        rewards = np.array([e.reward for e in batch])  # failed ones are -inf: no success
+        self.success_rate = float(np.mean(rewards > threshold))
+        step = c.mutation_adaptation_rate * (self.success_rate - 0.2) / 0.8
+        self.mutation_sigma = float(
+            np.clip(self.mutation_sigma * np.exp(step), c.mutation_min, c.mutation_sigma)
+        )
+
     def normalized_rewards(self) -> np.ndarray:
-        """The buffer's rewards mapped onto ``[0, 1]`` (best 1); all ones if they are equal."""
+        """The network's reward condition of each buffer entry, shape (N,), in ``[0, 1]`` with
+        the best 1 (all ones if the rewards are equal): the reward mapped affinely
+        (``reward_condition="value"``) or its rank (``"rank"``, ties share their mean rank)."""
         r = self.buffer.rewards
         span = r.max() - r.min()
-        return np.ones_like(r) if span <= 0 else (r - r.min()) / span
+        if span <= 0:
+            return np.ones_like(r)
+        if self.config.reward_condition == "rank":
+            ranks = _mean_ranks(r)
+            return ranks / ranks.max() if ranks.max() > 0 else np.ones_like(r)
+        return (r - r.min()) / span
 
     def _fit_normalizer(self) -> None:
         """Per-time mean and per-dimension scale of the buffer: the network models deviations
@@ -428,10 +670,14 @@ class RCNMPOptimizer(BaseOptimizer):
             trajs_np = (trajs_np - self._y_mean) / self._y_scale
         trajs = torch.as_tensor(trajs_np, dtype=torch.float32)
         rewards = torch.as_tensor(self.normalized_rewards(), dtype=torch.float32)
+        weights = self.training_weights()
+        w = None if weights is None else torch.as_tensor(weights, dtype=torch.float32)
         self.model.train()
         total = nll = kl = torch.zeros(())
         for _ in range(steps):
-            b = sample_batch(trajs, rewards, c.batch_size, c.obs_max, c.n_targets, self.torch_rng)
+            b = sample_batch(
+                trajs, rewards, c.batch_size, c.obs_max, c.n_targets, self.torch_rng, weights=w
+            )
             b = type(b)(*(x.to(self.device) for x in b))
             total, nll, kl = self.model.loss(b, c.beta, self._device_generator())
             self._adam.zero_grad(set_to_none=True)
@@ -440,6 +686,19 @@ class RCNMPOptimizer(BaseOptimizer):
         self.model.eval()
         self._trained_steps += steps
         self.last_loss = {"loss": total.item(), "nll": nll.item(), "kl": kl.item()}
+
+    def training_weights(self) -> np.ndarray | None:
+        """Probabilities (N,) of drawing each buffer entry into a training sample: the elite
+        share ``train_elite_share`` spread evenly over the elite, the rest over the others;
+        None (uniform) when the share is 0 or everyone is elite."""
+        c = self.config
+        n = len(self.buffer)
+        elite = self.elite_indices()
+        if c.train_elite_share <= 0 or len(elite) in (0, n):
+            return None
+        w = np.full(n, (1.0 - c.train_elite_share) / (n - len(elite)))
+        w[elite] = c.train_elite_share / len(elite)
+        return w
 
     def _device_generator(self) -> torch.Generator | None:
         return self.torch_rng if self.device.type == "cpu" else None
@@ -454,6 +713,8 @@ class RCNMPOptimizer(BaseOptimizer):
             "buffer": self.buffer.state_dict(),
             "trained_steps": self._trained_steps,
             "last_loss": self.last_loss,
+            "mutation_sigma": self.mutation_sigma,
+            "success_rate": self.success_rate,
         }
 
     def _load_algo_state(self, state: dict[str, Any]) -> None:
@@ -470,3 +731,6 @@ class RCNMPOptimizer(BaseOptimizer):
             self._fit_normalizer()  # derived from the buffer the model was last trained on
         self._trained_steps = int(state["trained_steps"])
         self.last_loss = dict(state["last_loss"])
+        self.mutation_sigma = float(state.get("mutation_sigma", self.config.mutation_sigma))
+        rate = state.get("success_rate")
+        self.success_rate = None if rate is None else float(rate)

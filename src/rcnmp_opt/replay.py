@@ -2,8 +2,10 @@
 
 Retention after each generation (DESIGN section 3): the last ``keep_last`` entries already in the
 buffer stay, then the generation's best ``keep_best`` and ``keep_random`` others drawn at random
-are added (all of them when ``keep_random`` is None); the best entry ever seen is never dropped.
-The original settings: bottle task ``keep_last=10, keep_best=1, keep_random=2``; via points
+are added (all of them when ``keep_random`` is None); the best entry ever seen is never dropped,
+nor, with ``keep_top = k``, the ``k`` best entries of the buffer (an elite archive: not in the
+paper, see ``RCNMPConfig.replay_keep_elite``). The original settings: bottle task
+``keep_last=10, keep_best=1, keep_random=2``; via points
 ``keep_last=15`` and every new trajectory. ``capacity`` bounds the size whatever the policy.
 """
 
@@ -35,14 +37,18 @@ class ReplayBuffer:
         keep_best: int = 1,
         keep_random: int | None = 2,
         capacity: int = 10_000,
+        keep_top: int = 0,
     ) -> None:
         if keep_last < 0 or keep_best < 0 or (keep_random is not None and keep_random < 0):
             raise ValueError("keep_last, keep_best and keep_random must be non-negative")
+        if keep_top < 0:
+            raise ValueError(f"keep_top must be non-negative, got {keep_top}")
         if capacity < 1:
             raise ValueError(f"capacity must be positive, got {capacity}")
         self.horizon, self.dim = horizon, dim
         self.keep_last, self.keep_best, self.keep_random = keep_last, keep_best, keep_random
         self.capacity = capacity
+        self.keep_top = keep_top
         self.trajectories = np.empty((0, horizon, dim))
         self.rewards = np.empty(0)
 
@@ -66,6 +72,9 @@ class ReplayBuffer:
         keep_old = np.arange(max(0, len(self) - self.keep_last), len(self))
         if old_best is not None and old_best not in keep_old:
             keep_old = np.concatenate([[old_best], keep_old])
+        if self.keep_top and len(self):
+            top = np.argsort(-self.rewards, kind="stable")[: self.keep_top]
+            keep_old = np.union1d(keep_old, top)  # sorted: the buffer's order is kept
         order = np.argsort(-rewards, kind="stable")
         best, rest = order[: self.keep_best], order[self.keep_best :]
         if self.keep_random is None or self.keep_random >= len(rest):

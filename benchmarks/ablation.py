@@ -1,0 +1,255 @@
+"""Ablation of RC-NMP+ (issue 8): each change on and off, beside CMA-ES on the same seeds.
+
+Variants: CMA-ES (``rcnmp_opt.baselines.CMAES``, default settings), the published method
+(``RCNMPConfig.paper()`` / ``via_points_paper()``), the default (``bottle()`` / ``via_points()``)
+and, per change, the default with that change's fields set back to the published preset's values.
+
+- BottlePassing2D, ``--seeds N`` seeds (optimizer seed and ``env.reset`` seed ``s``): successes
+  within 400 rollouts, median rollouts to the first success (the 1-based index, in the order told,
+  of the first candidate whose ``info["success"]`` holds; a run without success counts as more
+  than 400), mean best reward.
+- ViaPoints, ``--tasks M`` tasks: task ``k`` is ``env.reset(seed=k)`` with ``n_points = 2 + k % 4``;
+  error per point (``-best reward / n_points``) after 300 rollouts, mean and standard error.
+
+Writes ``summary.md`` and ``runs.csv`` (one row per run) under ``--out`` and prints the table.
+
+    .venv/bin/python benchmarks/ablation.py --seeds 50 --tasks 40          # full size
+    .venv/bin/python benchmarks/ablation.py --seeds 10 --tasks 8 --jobs 2  # smaller
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import rcnmp_opt  # noqa: F401  (registers the environments)
+from rcnmp_opt import RCNMPConfig, RCNMPOptimizer
+from rcnmp_opt.baselines import CMAES
+
+BOTTLE_BUDGET, VIA_BUDGET = 400, 300
+
+#: change name -> the config fields it consists of ("off": those fields from the paper preset)
+CHANGES: dict[str, tuple[str, ...]] = {
+    "smooth wide exploration": (
+        "initial_knots",
+        "initial_noise",
+        "mutation_knots",
+        "mutation_degree",
+    ),
+    "rank condition": ("reward_condition",),
+    "elite training share": ("train_elite_share",),
+    "elite latents": ("latent_sampling", "elite_latent_scale", "posterior_variance_add"),
+    "elite archive": ("replay_keep_elite",),
+    "1/5th-rule mutation": (
+        "mutation_adaptation",
+        "mutation_sigma",
+        "mutation_min",
+        "mutation_decay",
+    ),
+    "trajectory normalization": ("normalize_trajectories", "normalize_floor"),
+}
+
+#: options the defaults leave off, measured switched on
+OPTIONS: dict[str, dict[str, Any]] = {"time features": {"time_features": 16}}
+
+
+def _without(improved: RCNMPConfig, paper: RCNMPConfig, fields: tuple[str, ...]) -> RCNMPConfig:
+    return improved.replace(**{f: getattr(paper, f) for f in fields})
+
+
+def variants() -> dict[str, tuple[RCNMPConfig | None, RCNMPConfig | None]]:
+    """Variant name -> (bottle config, via-point config); None configs mean CMA-ES."""
+    bottle, via = RCNMPConfig.bottle(), RCNMPConfig.via_points()
+    bottle_p, via_p = RCNMPConfig.paper(), RCNMPConfig.via_points_paper()
+    out: dict[str, tuple[RCNMPConfig | None, RCNMPConfig | None]] = {
+        "CMA-ES": (None, None),
+        "RC-NMP (paper)": (bottle_p, via_p),
+        "RC-NMP+ (default)": (bottle, via),
+    }
+    for name, fields in CHANGES.items():
+        b_off, v_off = _without(bottle, bottle_p, fields), _without(via, via_p, fields)
+        if b_off == bottle and v_off == via:
+            continue  # the default does not use this change
+        out[f"default without {name}"] = (b_off, v_off)
+    for name, on in OPTIONS.items():
+        out[f"default with {name}"] = (bottle.replace(**on), via.replace(**on))
+    return out
+
+
+def _optimizer(env: gym.Env, seed: int, config: RCNMPConfig | None) -> Any:
+    if config is None:
+        return CMAES.from_env(env, seed=seed)
+    return RCNMPOptimizer.from_env(env, seed=seed, config=config)
+
+
+def run_bottle(config: RCNMPConfig | None, seed: int) -> dict[str, Any]:
+    env = gym.make("rcnmp/BottlePassing2D-v0")
+    opt = _optimizer(env, seed, config)
+    told, first, best = 0, None, -math.inf
+    start = time.perf_counter()
+    while told < BOTTLE_BUDGET:
+        cands = opt.ask(min(opt.config.population_size, BOTTLE_BUDGET - told))
+        rewards, info = env.unwrapped.score(np.stack([c.trajectory for c in cands]))
+        opt.tell(cands, rewards.tolist())
+        hits = np.flatnonzero(info["success"])
+        if first is None and len(hits):
+            first = told + int(hits[0]) + 1
+        told += len(cands)
+        best = max(best, float(rewards.max()))
+    return {
+        "task": "bottle",
+        "seed": seed,
+        "success": first is not None,
+        "first_success": first,
+        "best_reward": best,
+        "error_per_point": None,
+        "seconds": time.perf_counter() - start,
+    }
+
+
+def run_via(config: RCNMPConfig | None, task: int) -> dict[str, Any]:
+    n_points = 2 + task % 4
+    env = gym.make("rcnmp/ViaPoints-v0", n_points=n_points)
+    opt = _optimizer(env, task, config)  # from_env resets with seed=task
+    told, best = 0, -math.inf
+    start = time.perf_counter()
+    while told < VIA_BUDGET:
+        cands = opt.ask(min(opt.config.population_size, VIA_BUDGET - told))
+        rewards = []
+        for c in cands:
+            env.reset(seed=task)
+            rewards.append(float(env.step(c.trajectory)[1]))
+        opt.tell(cands, rewards)
+        told += len(cands)
+        best = max(best, max(rewards))
+    return {
+        "task": f"via{n_points}",
+        "seed": task,
+        "success": None,
+        "first_success": None,
+        "best_reward": best,
+        "error_per_point": -best / n_points,
+        "seconds": time.perf_counter() - start,
+    }
+
+
+def _job(args: tuple[str, str, RCNMPConfig | None, int]) -> dict[str, Any]:
+    variant, kind, config, seed = args
+    row = (run_bottle if kind == "bottle" else run_via)(config, seed)
+    return {"variant": variant, **row}
+
+
+def _median_first(rows: list[dict[str, Any]]) -> float:
+    firsts = [r["first_success"] if r["success"] else math.inf for r in rows]
+    return statistics.median(firsts) if firsts else math.nan
+
+
+def summarize(rows: list[dict[str, Any]], names: list[str]) -> list[dict[str, Any]]:
+    table = []
+    for name in names:
+        b = [r for r in rows if r["variant"] == name and r["task"] == "bottle"]
+        v = [r for r in rows if r["variant"] == name and r["task"] != "bottle"]
+        errs = [r["error_per_point"] for r in v]
+        table.append(
+            {
+                "variant": name,
+                "bottle_successes": sum(bool(r["success"]) for r in b),
+                "bottle_runs": len(b),
+                "bottle_median_first": _median_first(b),
+                "bottle_mean_best": float(np.mean([r["best_reward"] for r in b])) if b else None,
+                "via_error": float(np.mean(errs)) if errs else None,
+                "via_se": float(np.std(errs, ddof=1) / math.sqrt(len(errs)))
+                if len(errs) > 1
+                else None,
+                "via_tasks": len(v),
+                "seconds_per_run": float(np.mean([r["seconds"] for r in b + v])),
+            }
+        )
+    return table
+
+
+def markdown(table: list[dict[str, Any]], command: str) -> str:
+    lines = [
+        "# RC-NMP+ ablation (issue 8)",
+        "",
+        f"Command: `{command}`  ",
+        f"Machine: {platform.machine()}, {platform.python_version()}; budgets: bottle "
+        f"{BOTTLE_BUDGET} rollouts, via points {VIA_BUDGET} rollouts.",
+        "",
+        "| variant | bottle successes | median rollouts to 1st success | mean best reward "
+        "| via error per point (± s.e.) | s per run |",
+        "|---|---|---|---|---|---|",
+    ]
+    for t in table:
+        med = t["bottle_median_first"]
+        med_s = f">{BOTTLE_BUDGET}" if med == math.inf else f"{med:g}"
+        via = "" if t["via_error"] is None else f"{t['via_error']:.4f}"
+        if t["via_se"] is not None:
+            via += f" ± {t['via_se']:.4f}"
+        best = "" if t["bottle_mean_best"] is None else f"{t['bottle_mean_best']:.3f}"
+        lines.append(
+            f"| {t['variant']} | {t['bottle_successes']}/{t['bottle_runs']} | {med_s} | {best} "
+            f"| {via} ({t['via_tasks']} tasks) | {t['seconds_per_run']:.1f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=50, help="BottlePassing2D seeds (N)")
+    parser.add_argument("--tasks", type=int, default=40, help="ViaPoints tasks (M)")
+    parser.add_argument("--jobs", type=int, default=1, help="worker processes")
+    parser.add_argument(
+        "--variants", default="", help="comma-separated variant names (default: all)"
+    )
+    parser.add_argument("--out", default="benchmarks/results/ablation")
+    args = parser.parse_args(argv)
+    all_variants = variants()
+    names = [n for n in args.variants.split(",") if n] or list(all_variants)
+    unknown = sorted(set(names) - set(all_variants))
+    if unknown:
+        raise SystemExit(f"unknown variants {unknown}; known: {list(all_variants)}")
+    jobs: list[tuple[str, str, RCNMPConfig | None, int]] = []
+    for name in names:
+        b_cfg, v_cfg = all_variants[name]
+        jobs += [(name, "bottle", b_cfg, s) for s in range(args.seeds)]
+        jobs += [(name, "via", v_cfg, k) for k in range(args.tasks)]
+    mapper: Callable[..., Any]
+    if args.jobs > 1:
+        pool = ProcessPoolExecutor(args.jobs)
+        mapper = pool.map
+    else:
+        mapper = map
+    rows = list(mapper(_job, jobs))
+    table = summarize(rows, names)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "runs.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    with open(out / "summary.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(table[0]))
+        writer.writeheader()
+        writer.writerows(table)
+    command = "python benchmarks/ablation.py " + " ".join(
+        f"--{k} {v}" for k, v in vars(args).items() if v not in ("", None)
+    )
+    text = markdown(table, command)
+    (out / "summary.md").write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

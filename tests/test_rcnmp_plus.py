@@ -1,0 +1,224 @@
+"""RC-NMP+ (issue 8): each new option changes what it claims, the published presets, and the
+conditional-fidelity diagnostic. Tiny networks, fixed seeds."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from rcnmp_opt import RCNMPConfig, RCNMPOptimizer
+from rcnmp_opt.diagnostics import conditional_fidelity
+from rcnmp_opt.model import RCNMP, sample_batch
+from rcnmp_opt.replay import ReplayBuffer
+
+TINY = dict(encoder_layers=(32, 16), decoder_layers=(32,), latent_dim=4)
+T = 30
+
+
+def _told(seed: int = 0, generations: int = 1, **cfg) -> RCNMPOptimizer:
+    """An optimizer after ``generations`` generations on a cheap 1-D objective."""
+    target = np.sin(np.linspace(0, 3, T))[:, None]
+    base = dict(population_size=12, train_steps=5, train_steps_first=5, **TINY)
+    opt = RCNMPOptimizer(np.zeros((T, 1)), seed=seed, **{**base, **cfg})
+    for _ in range(generations):
+        cands = opt.ask()
+        opt.tell(cands, [-float(np.abs(c.trajectory - target).mean()) for c in cands])
+    return opt
+
+
+# ---------------------------------------------------------------------------------- presets
+def test_paper_preset_is_the_design_table() -> None:
+    p = RCNMPConfig.paper()
+    assert p.normalize_trajectories == "none" and p.reward_condition == "value"
+    assert (p.latent_dim, p.beta, p.obs_max, p.population_size) == (16, 0.01, 5, 40)
+    assert p.encoder_layers == (128, 128, 64, 32, 16) and p.decoder_layers == (128, 128, 64, 32)
+    assert p.latent_sampling == "prior" and p.prior_variance_max == 10.0
+    assert (p.mutation_knots, p.mutation_degree) == (20, 5)
+    assert p.mutation_adaptation == "schedule"
+    assert [p.mutation_scale(g) for g in (0, 10, 100)] == pytest.approx([0.1, 0.08, 0.01])
+    assert p.crossover_range == (0.05, 0.75)  # [10, 150) of 200
+    assert (p.replay_keep_last, p.replay_keep_best, p.replay_keep_random) == (10, 1, 2)
+    assert p.replay_keep_elite == 0 and p.train_elite_share == 0.0 and p.time_features == 0
+    assert p.initial_knots is None and p.initial_noise is None
+    v = RCNMPConfig.via_points_paper()
+    assert (v.latent_dim, v.beta, v.population_size) == (4, 1.0, 20)
+    assert v.encoder_layers == (128, 64, 32, 16, 8, 4) and v.decoder_layers == (128, 128)
+    assert v.latent_sampling == "posterior" and v.posterior_variance_add == 14.0
+    assert (v.mutation_knots, v.mutation_degree, v.mutation_scale(50)) == (20, 3, 0.08)
+    assert v.crossover_range == (0.2, 0.8)  # [40, 160) of 200
+    assert (v.replay_keep_last, v.replay_keep_random) == (15, None)
+    assert v.normalize_trajectories == "none" and v.time_features == 0
+    # the improved presets differ from the published ones only in RC-NMP+ fields
+    assert RCNMPConfig.via_points().latent_dim == 4
+    assert RCNMPConfig().latent_sampling == "elite" == RCNMPConfig.via_points().latent_sampling
+
+
+def test_new_fields_are_validated() -> None:
+    for bad in (
+        dict(reward_condition="raw"),
+        dict(train_elite_share=1.5),
+        dict(elite_count=0),
+        dict(time_features=1),
+        dict(mutation_adaptation="cma"),
+        dict(initial_knots=2),
+        dict(replay_keep_elite=-1),
+        dict(elite_latent_scale=-0.1),
+        dict(normalize_trajectories="median"),
+    ):
+        with pytest.raises(ValueError):
+            RCNMPConfig(**bad)
+
+
+def test_paper_preset_still_covers_the_paper_iv_a_demonstrations() -> None:
+    # tests/test_rcnmp.py's IV.A coverage test, with the published preset
+    x = np.linspace(-0.5, 0.5, 200)
+    params = [(0.65, -0.456), (0.45, -0.478), (0.35, -0.4102)]
+    params += [(-s, -o) for s, o in params]
+    demos = np.stack(
+        [np.exp(-(x**2) / (2 * s * s)) / (np.sqrt(2 * np.pi) * s) + o for s, o in params]
+    )[:, :, None]
+    opt = RCNMPOptimizer(demos, seed=0, config=RCNMPConfig.paper(train_steps_first=3000))
+    opt.tell(opt.ask(n=6), [0.0] * 6)
+    mid = np.clip(
+        opt.sample(20, variance=1.0)[:, 100, 0], demos[:, 100, 0].min(), demos[:, 100, 0].max()
+    )
+    assert (mid.max() - mid.min()) / np.ptp(demos[:, 100, 0]) >= 0.8
+
+
+# ---------------------------------------------------------------------------------- options
+def test_rank_condition_spreads_the_rewards_evenly() -> None:
+    opt = _told(replay_keep_random=None, reward_condition="rank")
+    r = opt.buffer.rewards
+    cond = opt.normalized_rewards()
+    assert cond.max() == 1.0 and cond.min() == 0.0
+    assert np.all(np.argsort(cond, kind="stable") == np.argsort(r, kind="stable"))
+    np.testing.assert_allclose(np.sort(cond), np.linspace(0, 1, len(r)))  # no ties here
+    value = _told(replay_keep_random=None, reward_condition="value").normalized_rewards()
+    assert not np.allclose(np.sort(value), np.linspace(0, 1, len(r)))
+
+
+def test_elite_training_share_raises_the_elite_share_of_batches() -> None:
+    shares = {}
+    for share in (0.0, 0.8):
+        opt = _told(replay_keep_random=None, train_elite_share=share, elite_count=2)
+        elite = opt.elite_indices()
+        w = opt.training_weights()
+        weights = None if w is None else torch.as_tensor(w, dtype=torch.float32)
+        trajs = torch.arange(len(opt.buffer), dtype=torch.float32)[:, None, None].expand(-1, T, 1)
+        rewards = torch.as_tensor(opt.normalized_rewards(), dtype=torch.float32)
+        g = torch.Generator().manual_seed(0)
+        b = sample_batch(trajs, rewards, 4000, 2, 3, g, weights=weights)
+        picked = b.target_y[:, 0, 0].long().numpy()
+        shares[share] = float(np.isin(picked, elite).mean())
+        assert len(elite) == 2 and len(opt.buffer) > 6
+    assert shares[0.0] < 0.35  # two of more than six entries, drawn uniformly
+    assert shares[0.8] == pytest.approx(0.8, abs=0.03)
+
+
+def test_elite_latents_lie_near_the_elite_posterior_means() -> None:
+    opt = _told(generations=2, replay_keep_random=None, elite_latent_scale=0.1)
+    elite = opt.elite_indices()
+    g = torch.Generator().manual_seed(1)
+    z = opt._sample_latents(200, torch.Generator().manual_seed(2)).numpy()
+    mu, _ = opt.encode_entries(np.repeat(elite, 50), g)
+    means = mu.numpy()
+    nearest = np.linalg.norm(z[:, None] - means[None], axis=-1).min(1)
+    prior = np.random.default_rng(0).standard_normal(z.shape) * 3.0  # generation 2's prior
+    prior_nearest = np.linalg.norm(prior[:, None] - means[None], axis=-1).min(1)
+    assert np.median(nearest) < 0.25 * np.median(prior_nearest)
+
+
+def test_one_fifth_rule_narrows_after_failures_and_widens_after_successes() -> None:
+    opt = _told(mutation_adaptation="one_fifth", mutation_sigma=0.1, mutation_min=0.001)
+    start = opt.mutation_sigma
+    cands = opt.ask()
+    opt.tell(cands, [-1e6] * len(cands))  # nobody beats the elite
+    assert opt.success_rate == 0.0
+    narrowed = opt.mutation_sigma
+    assert narrowed == pytest.approx(start * np.exp(-0.5 * 0.2 / 0.8))
+    assert opt.current_mutation_scale() == narrowed
+    cands = opt.ask()
+    opt.tell(cands, [1e6] * len(cands))  # everybody does
+    assert opt.success_rate == 1.0
+    assert opt.mutation_sigma == pytest.approx(min(0.1, narrowed * np.exp(0.5)))
+    schedule = _told(mutation_adaptation="schedule")
+    assert schedule.current_mutation_scale() == schedule.config.mutation_scale(1)
+
+
+def test_elite_archive_keeps_the_best_entries_the_paper_buffer_forgets() -> None:
+    rng = np.random.default_rng(0)
+    plain = ReplayBuffer(3, 1, keep_last=2, keep_best=1, keep_random=1)
+    archive = ReplayBuffer(3, 1, keep_last=2, keep_best=1, keep_random=1, keep_top=3)
+    for g in range(6):
+        rewards = np.array([10.0 - g, -50.0, -60.0]) if g < 3 else np.full(3, -100.0 - g)
+        for buf in (plain, archive):
+            buf.add_generation(np.zeros((3, 3, 1)), rewards, np.random.default_rng(g))
+    top3 = [10.0, 9.0, 8.0]
+    assert sorted(archive.rewards, reverse=True)[:3] == top3
+    assert sorted(plain.rewards, reverse=True)[:3] != top3  # only the best survives there
+    del rng
+
+
+def test_time_features_feed_gaussian_bumps_of_time() -> None:
+    model = RCNMP(dim=1, latent_dim=2, encoder_layers=(8,), decoder_layers=(8,), time_features=5)
+    feats = model._time(torch.tensor([[0.0], [0.5], [1.0]]))
+    assert feats.shape == (3, 6)
+    np.testing.assert_allclose(feats[:, 0], [0.0, 0.5, 1.0])
+    assert int(feats[1, 1:].argmax()) == 2 and float(feats[1, 3]) == pytest.approx(1.0)
+    assert model.decoder[0][0].in_features == 2 + 1 + 6  # z, r and the time features
+    with pytest.raises(ValueError, match="time_features"):
+        RCNMP(dim=1, latent_dim=2, encoder_layers=(8,), decoder_layers=(8,), time_features=1)
+
+
+def test_smooth_initial_exploration_uses_its_own_knots() -> None:
+    rough = RCNMPOptimizer(np.zeros((100, 1)), seed=0, initial_knots=None, mutation_knots=20)
+    smooth = RCNMPOptimizer(np.zeros((100, 1)), seed=0, initial_knots=6, mutation_knots=20)
+
+    def roughness(opt: RCNMPOptimizer) -> float:
+        x = np.stack([c.trajectory for c in opt.ask()[1:]])
+        return float(np.mean(np.diff(x, n=2, axis=1) ** 2) / np.mean(x**2))
+
+    assert roughness(smooth) < 0.2 * roughness(rough)
+
+
+def test_new_state_round_trips_exactly() -> None:
+    opt = _told(generations=2, mutation_adaptation="one_fifth")
+    state = opt.state_dict()
+    clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **state["config"])
+    clone.load_state_dict(state)
+    assert clone.mutation_sigma == opt.mutation_sigma and clone.success_rate == opt.success_rate
+    a, b = opt.ask(), clone.ask()
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x.trajectory, y.trajectory)
+
+
+# ---------------------------------------------------------------------------------- diagnostic
+def test_fidelity_on_a_single_trajectory_is_within_a_few_centimetres() -> None:
+    t = np.linspace(0, 1, 50)
+    path = np.stack([0.5 + 0.1 * np.sin(2 * np.pi * t), -0.4 + 0.8 * t], axis=1)  # metres
+    opt = RCNMPOptimizer(path, seed=0, train_steps_first=600, **TINY)
+    cands = opt.ask(n=1)
+    opt.tell(cands, [-1.0])
+    before = opt.torch_rng.get_state()
+    report = conditional_fidelity(opt, n_samples=10, quantiles=(0.5, 1.0))
+    assert torch.equal(opt.torch_rng.get_state(), before)  # measuring changes no random stream
+    assert json.loads(json.dumps(report)) == report  # plain JSON-able dicts
+    assert [r["quantile"] for r in report] == [0.5, 1.0]
+    for r in report:
+        assert r["n_band"] == 1 and r["condition"] == 1.0
+        assert r["distance"] < 0.03 and r["max_distance"] < 0.08  # within a few cm
+        assert 0.0 <= r["spread"] < 0.03
+
+
+def test_fidelity_misuse_raises() -> None:
+    opt = RCNMPOptimizer(np.zeros((T, 1)), seed=0, **TINY)
+    with pytest.raises(RuntimeError, match="trained"):
+        conditional_fidelity(opt)
+    opt = _told()
+    with pytest.raises(ValueError, match="quantiles"):
+        conditional_fidelity(opt, quantiles=(1.5,))
+    with pytest.raises(ValueError, match="n_samples"):
+        conditional_fidelity(opt, n_samples=0)
