@@ -34,6 +34,7 @@ def _make(algo: str):
             population_size=10,
             train_steps=5,
             train_steps_first=5,
+            replay_keep_last=10_000,  # keep everything: the capacity bound is what is soaked
             replay_keep_random=None,
             replay_capacity=200,
         )

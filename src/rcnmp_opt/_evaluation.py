@@ -1,8 +1,9 @@
 """Evaluating a generation of candidates for :mod:`rcnmp_opt.runner` (private).
 
 In the main process (through the environment's batched ``score`` when it has one, else one
-``reset`` + ``step`` per candidate), or through a ``concurrent.futures`` executor whose workers
-build their environment once. A rollout that raises or gives NaN/inf comes back as a failed
+``reset`` + ``step`` per candidate), through a ``concurrent.futures`` executor whose workers
+build their environment once, or through a :class:`PopulationBackend` (the Ray actors of
+:mod:`rcnmp_opt.ray_backend`). A rollout that raises or gives NaN/inf comes back as a failed
 outcome, never as an exception; a worker process that dies is retried so that the candidate
 that killed it is identified.
 """
@@ -16,7 +17,7 @@ import threading
 from collections.abc import Sequence
 from concurrent.futures import BrokenExecutor, Executor, Future, ProcessPoolExecutor
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
@@ -29,8 +30,11 @@ __all__ = [
     "EvaluationError",
     "Evaluator",
     "Outcome",
+    "PopulationBackend",
     "WorkerCrashError",
     "candidate_seed",
+    "evaluate_one",
+    "make_env",
 ]
 
 
@@ -66,7 +70,40 @@ class EnvSpec:
     kwargs: dict[str, Any]
 
 
+@runtime_checkable
+class PopulationBackend(Protocol):
+    """Evaluates a generation somewhere else (e.g. :class:`rcnmp_opt.ray_backend.RayEvaluator`).
+
+    ``evaluate`` returns one :class:`Outcome` per candidate, in candidate order, so that the
+    history does not depend on the backend; a rollout that raises or gives NaN/inf, and one whose
+    worker dies, come back as failed outcomes (the latter naming the candidate). It raises
+    :class:`EvaluationError` only when evaluation cannot go on (e.g. no worker can build the
+    environment).
+    """
+
+    def evaluate(
+        self,
+        spec: EnvSpec,
+        candidate_ids: Sequence[int],
+        trajectories: Sequence[np.ndarray],
+        seeds: Sequence[int],
+    ) -> list[Outcome]:
+        """Outcomes of ``trajectories`` (each (T, d)) reset with ``seeds``, in their order."""
+        ...
+
+    def close(self) -> None:
+        """Release the workers (idempotent)."""
+        ...
+
+
 _local = threading.local()  # per thread (thread pools) and per process (process pools)
+
+
+def make_env(spec: EnvSpec) -> Any:
+    """A fresh environment built from ``spec`` (in a worker: registers the ``rcnmp/...`` ids)."""
+    import rcnmp_opt  # noqa: F401  (registers the rcnmp/... ids in a fresh worker)
+
+    return gym.make(spec.make, **spec.kwargs)
 
 
 def _worker_env(spec: EnvSpec) -> Any:
@@ -76,9 +113,7 @@ def _worker_env(spec: EnvSpec) -> Any:
     if cached is not None:
         with contextlib.suppress(Exception):
             cached[1].close()
-    import rcnmp_opt  # noqa: F401  (registers the rcnmp/... ids in a fresh worker)
-
-    env = gym.make(spec.make, **spec.kwargs)
+    env = make_env(spec)
     _local.env = (spec.key, env)
     return env
 
@@ -95,10 +130,12 @@ def _worker_evaluate(spec: EnvSpec, trajectory: np.ndarray, reset_seed: int) -> 
         env = _worker_env(spec)
     except Exception as exc:
         return Outcome(math.nan, False, {}, f"{type(exc).__name__}: {exc}", setup_failed=True)
-    return _evaluate_one(env, trajectory, reset_seed)
+    return evaluate_one(env, trajectory, reset_seed)
 
 
-def _evaluate_one(env: Any, trajectory: np.ndarray, reset_seed: int) -> Outcome:
+def evaluate_one(env: Any, trajectory: np.ndarray, reset_seed: int) -> Outcome:
+    """One rollout of ``trajectory`` (T, d) on ``env`` reset with ``reset_seed``; a rollout that
+    raises or gives a non-finite reward comes back failed (``error`` set), never raised."""
     try:
         r = rollout(env, trajectory, seed=reset_seed)
     except Exception as exc:  # a failing rollout is told failed, not raised
@@ -131,7 +168,8 @@ def _evaluate_batched(env: Any, trajs: np.ndarray, reset_seed: int) -> list[Outc
 
 
 class Evaluator:
-    """Evaluates a generation: batched ``score``, one by one, or through an executor."""
+    """Evaluates a generation: batched ``score``, one by one, through an executor, or through a
+    :class:`PopulationBackend` (closed with the evaluator when ``owns_backend``)."""
 
     def __init__(
         self,
@@ -139,12 +177,16 @@ class Evaluator:
         spec: EnvSpec | None,
         executor: Executor | None,
         workers: int,
+        backend: PopulationBackend | None = None,
+        owns_backend: bool = False,
     ) -> None:
         self.env, self.spec = env, spec
         self.executor, self.workers = executor, workers
+        self.backend, self.owns_backend = backend, owns_backend
         self._owned: ProcessPoolExecutor | None = None
         self.batched = (
             executor is None
+            and backend is None
             and workers == 1
             and callable(getattr(getattr(env, "unwrapped", env), "score", None))
         )
@@ -174,15 +216,26 @@ class Evaluator:
         if self._owned is not None:
             self._owned.shutdown(wait=False, cancel_futures=True)
             self._owned = None
+        if self.backend is not None and self.owns_backend:
+            self.backend.close()
 
     def __call__(self, candidates: Sequence[Candidate], seeds: Sequence[int]) -> list[Outcome]:
         trajs = [np.asarray(c.trajectory) for c in candidates]
+        if self.backend is not None:
+            assert self.spec is not None
+            outcomes = self.backend.evaluate(self.spec, [c.id for c in candidates], trajs, seeds)
+            if len(outcomes) != len(candidates):
+                raise EvaluationError(
+                    f"the evaluation backend returned {len(outcomes)} outcomes for "
+                    f"{len(candidates)} candidates"
+                )
+            return outcomes
         if self.executor is None and self.workers == 1:
             if self.batched and len(set(seeds)) == 1:
                 out = _evaluate_batched(self.env, np.stack(trajs), seeds[0])
                 if out is not None:
                     return out
-            return [_evaluate_one(self.env, t, s) for t, s in zip(trajs, seeds, strict=True)]
+            return [evaluate_one(self.env, t, s) for t, s in zip(trajs, seeds, strict=True)]
         executor = self.executor if self.executor is not None else self._pool()
         return self._through(executor, candidates, trajs, seeds)
 

@@ -5,6 +5,8 @@
     rcnmp-opt run --env rcnmp/BottlePassing2D-v0 --algo rcnmp --budget 400 --seed 0 --out runs/a
     rcnmp-opt compare --algos rcnmp,cmaes --envs rcnmp/BottlePassing2D-v0 --seeds 0-4 \\
         --budget 400 --out runs/cmp
+    rcnmp-opt compare --algos rcnmp,cmaes --envs rcnmp/BottlePassingUR10-v0 --seeds 0-49 \\
+        --budget 400 --out runs/sweep --backend ray --address auto     # one Ray task per run
     rcnmp-opt plot runs/cmp
     rcnmp-opt render --env rcnmp/BottlePassingUR10-v0 --trajectory runs/a/best.npy --out a.gif
 
@@ -172,6 +174,37 @@ def print_summary(result: Any, quiet: bool = False) -> None:
         print(f"output folder: {result.out}")
 
 
+def _check_workers(workers: Any) -> int | None:
+    if workers is None:
+        return None
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise UsageError(f"workers must be a positive integer, got {workers!r}")
+    return workers
+
+
+def _connect_ray(args: argparse.Namespace) -> bool:
+    """Join ``--address`` (or start a local Ray) for ``--backend ray``; True when connected here
+    (the caller then shuts Ray down)."""
+    if args.backend != "ray":
+        if args.address is not None:
+            raise UsageError("--address applies to --backend ray")
+        return False
+    from rcnmp_opt import ray_backend
+
+    try:
+        ray_backend.require_ray()
+    except ImportError as exc:
+        raise UsageError(str(exc)) from None
+    return ray_backend.init_ray(args.address)
+
+
+def _shutdown_ray(started: bool) -> None:
+    if started:
+        import ray
+
+        ray.shutdown()
+
+
 # ---------------------------------------------------------------------------------- run
 
 
@@ -181,20 +214,27 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     settings = parse_settings(args.set)
     check_settings(args.algo, settings)
-    bar = ProgressBar(f"{args.algo} {args.env} seed {args.seed}", disable=args.quiet)
-    result = optimize(
-        args.env,
-        args.algo,
-        budget=args.budget,
-        seed=args.seed,
-        out=args.out,
-        workers=args.workers,
-        resume=args.resume,
-        env_kwargs=_json_object(args.env_kwargs, "--env-kwargs"),
-        settings=settings,
-        reset_seed=args.reset_seed,
-        callbacks=[bar],
-    )
+    workers = _check_workers(args.workers)
+    env_kwargs = _json_object(args.env_kwargs, "--env-kwargs")
+    started = _connect_ray(args)
+    try:
+        bar = ProgressBar(f"{args.algo} {args.env} seed {args.seed}", disable=args.quiet)
+        result = optimize(
+            args.env,
+            args.algo,
+            budget=args.budget,
+            seed=args.seed,
+            out=args.out,
+            workers=workers,
+            backend=args.backend,
+            resume=args.resume,
+            env_kwargs=env_kwargs,
+            settings=settings,
+            reset_seed=args.reset_seed,
+            callbacks=[bar],
+        )
+    finally:
+        _shutdown_ray(started)
     print_summary(result, args.quiet)
     if args.plot:
         from rcnmp_opt.plotting import plot_dir
@@ -281,20 +321,88 @@ def _per_env_kwargs(env_kwargs: dict[str, Any], envs: list[str]) -> dict[str, di
     return {e: dict(env_kwargs) for e in envs}
 
 
+_Job = tuple[str, str, int, Path]  # env, algo, seed, run folder
+
+
+def _compare_here(
+    jobs: list[_Job],
+    budget: int,
+    workers: int | None,
+    env_kwargs: dict[str, dict[str, Any]],
+    settings: dict[str, dict[str, Any]],
+    args: argparse.Namespace,
+    out: Path,
+    done: Any,
+) -> int:
+    """The runs one after the other in this process; returns the failed rollouts."""
+    from rcnmp_opt.runner import optimize
+
+    failed = 0
+    for env, algo, seed, run_dir in jobs:
+        bar = ProgressBar(
+            f"{algo} {_env_dirname(env)} seed {seed}", disable=args.quiet, leave=False
+        )
+        result = optimize(
+            env,
+            algo,
+            budget=budget,
+            seed=seed,
+            out=run_dir,
+            workers=workers,
+            resume=args.resume,
+            env_kwargs=env_kwargs[env],
+            settings=settings[algo],
+            callbacks=[bar],
+        )
+        failed += len(result.failures)
+        done(1)
+    return failed
+
+
+def _compare_on_ray(
+    jobs: list[_Job],
+    budget: int,
+    workers: int | None,
+    env_kwargs: dict[str, dict[str, Any]],
+    settings: dict[str, dict[str, Any]],
+    args: argparse.Namespace,
+    out: Path,
+    done: Any,
+) -> int:
+    """Every run a Ray task, their folders gathered under ``out``; returns the failed rollouts."""
+    from rcnmp_opt.ray_backend import RunJob, run_on_ray
+
+    ray_jobs = [
+        RunJob(
+            env,
+            algo,
+            seed,
+            budget,
+            str(run_dir),
+            env_kwargs[env],
+            settings[algo],
+            resume=args.resume,
+            workers=workers,
+        )
+        for env, algo, seed, run_dir in jobs
+    ]
+    return sum(run_on_ray(ray_jobs, out, on_done=lambda *_: done(1)))
+
+
 def _cmd_compare(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
     from rcnmp_opt.algorithms import ALGORITHMS, as_setting_value, check_settings
     from rcnmp_opt.plotting import plot_dir
     from rcnmp_opt.results import load_run, summarize, write_summary_csv, write_summary_md
-    from rcnmp_opt.runner import CHECKPOINT_FILE, HISTORY_FILE, optimize
+    from rcnmp_opt.runner import CHECKPOINT_FILE, HISTORY_FILE
 
     cfg = load_compare_config(args.config) if args.config else {}
     algos = _str_list(args.algos if args.algos is not None else cfg.get("algos", ""), "algos")
     envs = _str_list(args.envs if args.envs is not None else cfg.get("envs", ""), "envs")
     seeds = parse_seeds(args.seeds if args.seeds is not None else cfg.get("seeds", "0"))
     budget = args.budget if args.budget is not None else cfg.get("budget")
-    workers = args.workers if args.workers is not None else cfg.get("workers", 1)
+    workers = _check_workers(args.workers if args.workers is not None else cfg.get("workers"))
     if not isinstance(budget, int) or isinstance(budget, bool) or budget < 1:
         raise UsageError(f"give a positive --budget (or budget in the config), got {budget!r}")
     for a in algos:
@@ -323,29 +431,17 @@ def _cmd_compare(args: argparse.Namespace) -> int:
                 f"{len(taken)} run folder(s) already exist (first: {taken[0]}); "
                 "pass --resume to continue them or choose another --out"
             )
+    run_settings = {a: {k: as_setting_value(v) for k, v in settings[a].items()} for a in algos}
+    started = _connect_ray(args)
     outer = tqdm(total=len(jobs), desc="runs", unit="run", disable=args.quiet, position=0)
-    failed_rollouts = 0
     try:
-        for env, algo, seed, run_dir in jobs:
-            bar = ProgressBar(
-                f"{algo} {_env_dirname(env)} seed {seed}", disable=args.quiet, leave=False
-            )
-            result = optimize(
-                env,
-                algo,
-                budget=budget,
-                seed=seed,
-                out=run_dir,
-                workers=workers,
-                resume=args.resume,
-                env_kwargs=env_kwargs[env],
-                settings={k: as_setting_value(v) for k, v in settings[algo].items()},
-                callbacks=[bar],
-            )
-            failed_rollouts += len(result.failures)
-            outer.update(1)
+        run_all = _compare_on_ray if args.backend == "ray" else _compare_here
+        failed_rollouts = run_all(
+            jobs, budget, workers, env_kwargs, run_settings, args, out, outer.update
+        )
     finally:
         outer.close()
+        _shutdown_ray(started)
     rows = summarize([load_run(d) for *_, d in jobs])
     write_summary_csv(rows, out / "summary.csv")
     write_summary_md(rows, out / "summary.md")
@@ -353,7 +449,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     if not args.quiet:
         print((out / "summary.md").read_text(), end="")
         if failed_rollouts:
-            print(f"failed rollouts: {failed_rollouts} (see the warnings above)")
+            where = "the warnings above" if args.backend == "process" else "failed_ids in history"
+            print(f"failed rollouts: {failed_rollouts} (see {where})")
         for path in [out / "summary.csv", out / "summary.md", *figures]:
             print(f"wrote {path}")
     return 0
@@ -483,6 +580,20 @@ def build_parser() -> argparse.ArgumentParser:
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
 
+    def backend_options(p: argparse.ArgumentParser, process: str, ray: str) -> None:
+        p.add_argument(
+            "--backend",
+            choices=("process", "ray"),
+            default="process",
+            help=f"process (default): {process}; ray: {ray} (needs the ray extra: "
+            "pip install 'rcnmp-opt[ray]')",
+        )
+        p.add_argument(
+            "--address",
+            help="with --backend ray: the cluster to join (auto, HOST:6379 or ray://HOST:10001; "
+            "default: start a local Ray)",
+        )
+
     from rcnmp_opt.algorithms import ALGORITHMS
 
     algos = ", ".join(ALGORITHMS)
@@ -506,7 +617,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="algorithm setting (value parsed as JSON, else a string; lists become tuples); "
         "repeatable",
     )
-    p.add_argument("--workers", type=int, default=1, help="rollout worker processes (default 1)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        help="rollout worker processes (default 1: this process); with --backend ray, Ray "
+        "actors (default: one per free CPU of the cluster)",
+    )
+    backend_options(p, "a process pool of --workers", "Ray actors holding an environment each")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument(
         "--reset-seed",
@@ -535,7 +652,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="TOML file with algos, envs, seeds, budget, workers, env_kwargs and "
         "[settings.<algo>] tables",
     )
-    p.add_argument("--workers", type=int, help="rollout worker processes per run (default 1)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        help="rollout worker processes per run (default 1: the run's own process)",
+    )
+    backend_options(
+        p,
+        "one run after the other",
+        "every run a Ray task reserving --workers CPUs; the run folders are gathered here",
+    )
     p.add_argument("--resume", action="store_true", help="continue (or skip) existing runs")
     common(p)
     p.set_defaults(func=_cmd_compare)

@@ -2,8 +2,9 @@
 
 :func:`optimize` runs the ask/tell loop of DESIGN section 6: ask a generation, evaluate every
 candidate (one ``reset`` + one ``step`` each, in the main process, through the environment's
-batched ``score`` when it has one, or in parallel through a ``concurrent.futures`` executor), tell
-the rewards, record one history row. With ``out`` it writes a run folder::
+batched ``score`` when it has one, in parallel through a ``concurrent.futures`` executor or a
+process pool, or on Ray actors with ``backend="ray"``), tell the rewards, record one history
+row. With ``out`` it writes a run folder::
 
     out/
       config.json       algorithm, every optimizer setting, env id + kwargs, version, seed, budget
@@ -46,6 +47,7 @@ from rcnmp_opt._evaluation import (
     EvaluationError,
     Evaluator,
     Outcome,
+    PopulationBackend,
     WorkerCrashError,
     candidate_seed,
 )
@@ -63,6 +65,7 @@ __all__ = [
     "CandidateFailure",
     "EvaluationError",
     "GenerationEvent",
+    "PopulationBackend",
     "RunResult",
     "RunStart",
     "WorkerCrashError",
@@ -93,6 +96,7 @@ HISTORY_FIELDS: dict[str, str] = {
 """The columns of ``history.jsonl``, in order, with their meaning."""
 
 ResetSeed = Literal["run", "candidate"]
+Backend = Literal["process", "ray"]
 
 
 class CandidateFailure(NamedTuple):
@@ -354,7 +358,8 @@ def optimize(
     callbacks: Iterable[Any] = (),
     out: str | os.PathLike[str] | None = None,
     executor: Executor | None = None,
-    workers: int = 1,
+    workers: int | None = None,
+    backend: Backend | PopulationBackend = "process",
     resume: bool = False,
     env_kwargs: Mapping[str, Any] | None = None,
     settings: Mapping[str, Any] | None = None,
@@ -376,9 +381,16 @@ def optimize(
             refused unless ``resume``.
         executor: evaluate candidates through this ``concurrent.futures.Executor`` (it builds an
             environment per worker thread or process from the env's id and kwargs).
-        workers: with no executor, N > 1 evaluates through a process pool of N workers, each
-            building its environment once. Results keep candidate order: history does not
-            depend on N.
+        workers: with ``backend="process"`` and no executor, N > 1 evaluates through a process
+            pool of N workers, each building its environment once (None: 1, in this process).
+            With ``backend="ray"``, the number of Ray actors (None: one per free CPU of the
+            cluster). Results keep candidate order: history depends on neither N nor backend.
+        backend: ``"process"`` (this process, a process pool or ``executor``), ``"ray"`` (a
+            :class:`~rcnmp_opt.ray_backend.RayEvaluator` of ``workers`` actors for this run,
+            joining the connected Ray or starting a local one; needs the ``ray`` extra), or a
+            :class:`PopulationBackend` object such as a ``RayEvaluator`` you made (reused
+            across runs; you close it). ``backend="ray"`` builds each actor's environment from
+            the id, as ``workers`` does.
         resume: continue the run in ``out`` from its checkpoint (a fresh run if it has none);
             without ``settings``, the run's own; with them, they must match.
         env_kwargs: keyword arguments of ``gym.make`` (with an id only).
@@ -394,7 +406,8 @@ def optimize(
         FileExistsError: ``out`` holds a run and ``resume`` is False.
         ValueError: bad arguments, or ``resume`` with another algorithm, env or seed.
         EvaluationError: the evaluation itself broke (a caller's executor lost a worker:
-            :class:`WorkerCrashError`).
+            :class:`WorkerCrashError`; Ray actors that cannot start or build the environment).
+        ImportError: ``backend="ray"`` without the ``ray`` extra.
 
     >>> from rcnmp_opt.runner import optimize
     >>> res = optimize("rcnmp/BottlePassing2D-v0", "cmaes", budget=40, seed=0)
@@ -403,12 +416,31 @@ def optimize(
     """
     if not isinstance(budget, (int, np.integer)) or isinstance(budget, bool) or budget < 1:
         raise ValueError(f"budget must be a positive integer (rollouts), got {budget!r}")
-    if not isinstance(workers, (int, np.integer)) or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
-    if executor is not None and workers > 1:
-        raise ValueError("pass either an executor or workers > 1, not both")
+    if workers is not None and (
+        not isinstance(workers, (int, np.integer)) or isinstance(workers, bool) or workers < 1
+    ):
+        raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
+    remote: PopulationBackend | None = None
+    if isinstance(backend, str):
+        if backend not in ("process", "ray"):
+            raise ValueError(
+                f"backend must be 'process', 'ray' or a backend object, got {backend!r}"
+            )
+    elif isinstance(backend, PopulationBackend):
+        remote = backend
+        if workers is not None:
+            raise ValueError("workers do not apply to a backend object (it has its own workers)")
+    else:
+        raise TypeError(f"backend must be 'process', 'ray' or a PopulationBackend, got {backend!r}")
+    if executor is not None and (backend != "process" or (workers or 1) > 1):
+        raise ValueError("pass either an executor, workers > 1 or a backend other than 'process'")
     if reset_seed not in ("run", "candidate"):
         raise ValueError(f"reset_seed must be 'run' or 'candidate', got {reset_seed!r}")
+    owns_remote = backend == "ray"
+    if owns_remote:  # before any file is written: ImportError without the extra
+        from rcnmp_opt.ray_backend import RayEvaluator
+
+        remote = RayEvaluator(num_actors=workers)  # starts nothing until the first generation
     if settings and not isinstance(optimizer, str):
         raise ValueError("settings apply when the optimizer is given by name")
     cbs = _callbacks(callbacks)
@@ -475,8 +507,9 @@ def optimize(
             checkpoint.atomic_write_bytes(
                 out_dir / CONFIG_FILE, (json.dumps(config, indent=2) + "\n").encode()
             )
+        n_workers = 1 if remote is not None else int(workers or 1)
         spec = None
-        if executor is not None or workers > 1:
+        if executor is not None or n_workers > 1 or remote is not None:
             if env_id is None:
                 raise ValueError(
                     "parallel evaluation builds one environment per worker from an id: pass an "
@@ -487,7 +520,7 @@ def optimize(
                 spec = EnvSpec(key, env, kwargs)
             else:  # rebuilt from its spec, entry point included (an id may need a module import)
                 spec = EnvSpec(key, env_obj.spec, {})
-        evaluator = Evaluator(env_obj, spec, executor, int(workers))
+        evaluator = Evaluator(env_obj, spec, executor, n_workers, remote, owns_remote)
         _call(cbs, "on_start", run.start_info(notes))
         stop = run.loop(evaluator, cbs, reset_seed)
         result = run.result(stop, notes, resumed=ckpt_state is not None)

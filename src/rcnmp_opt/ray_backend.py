@@ -1,0 +1,459 @@
+"""Ray backend (the ``ray`` extra): a run's rollouts on Ray actors, a sweep's runs as Ray tasks.
+
+Two levels of parallelism, for work that outgrows one machine (DESIGN section 6):
+
+- :class:`RayEvaluator` evaluates a run's generations on long-lived Ray actors, each holding an
+  environment built once from the run's id and keyword arguments. Candidates are dispatched as
+  actors free up and their outcomes put back in candidate order, so the history is the same as
+  with the process pool or in the main process. ``optimize(env, algo, backend="ray")`` makes one
+  for the run; pass your own (``backend=RayEvaluator(...)``) to reuse its actors across runs.
+- :func:`run_on_ray` runs many independent runs (a ``compare`` sweep) as Ray tasks, each calling
+  :func:`rcnmp_opt.runner.optimize` into its run folder. A task that can see the folder (same
+  machine or a shared file system) writes it directly, generation by generation; one on another
+  node writes a scratch copy and ships the files back, which the driver writes into the folder.
+
+Ray is imported only when used; without it, :func:`require_ray` raises ``ImportError`` saying
+``pip install 'rcnmp-opt[ray]'``. Connect to a cluster with :func:`init_ray` (``address="auto"``
+or ``"ray://host:10001"``) before, or let :class:`RayEvaluator` start a local Ray.
+
+>>> from rcnmp_opt.ray_backend import RayEvaluator  # importing never needs ray
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import secrets
+import tempfile
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rcnmp_opt._evaluation import EnvSpec, EvaluationError, Outcome, evaluate_one, make_env
+
+__all__ = [
+    "RAY_MISSING",
+    "RayEvaluator",
+    "RunJob",
+    "init_ray",
+    "require_ray",
+    "run_on_ray",
+]
+
+RAY_MISSING = (
+    "the Ray backend needs the 'ray' extra, which is not installed: pip install 'rcnmp-opt[ray]'"
+)
+"""The message of the ``ImportError`` raised when ray is missing."""
+
+_PROBE = ".rcnmp_ray_probe"  # written by the driver into a sweep folder: "can the task see it?"
+_RUN_FILES = ("config.json", "history.jsonl", "best.npy", "population.npz")
+_CHECKPOINT = "checkpoint.pt"  # written last: a folder with it is a consistent run
+
+
+def require_ray() -> Any:
+    """The ``ray`` module, or ``ImportError`` with the install command when it is missing."""
+    try:
+        import ray
+    except ImportError as exc:
+        raise ImportError(RAY_MISSING) from exc
+    return ray
+
+
+def init_ray(address: str | None = None, **init_kwargs: Any) -> bool:
+    """Connect to Ray unless already connected; True when this call connected (or started it).
+
+    Args:
+        address: a running cluster (``"auto"``, ``"host:6379"``, ``"ray://host:10001"``); None
+            starts a local Ray (or joins the one ``RAY_ADDRESS`` names).
+        init_kwargs: more arguments of ``ray.init`` (``num_cpus=2``, ``runtime_env=...``).
+    """
+    ray = require_ray()
+    if ray.is_initialized():
+        return False
+    ray.init(address=address, **init_kwargs)
+    return True
+
+
+# ---------------------------------------------------------------------------------- actors
+
+
+class _EnvActor:
+    """A Ray actor's state: one environment, rebuilt only when the run (``spec.key``) changes."""
+
+    def __init__(self) -> None:
+        self._key: str | None = None
+        self._env: Any = None
+
+    def setup(self, spec: EnvSpec) -> str | None:
+        """Build the environment of ``spec``; the error message when that failed, else None."""
+        if self._key == spec.key:
+            return None
+        if self._env is not None:
+            try:
+                self._env.close()
+            except Exception:  # closing the previous run's env is best effort
+                pass
+        self._key, self._env = None, None
+        try:
+            self._env = make_env(spec)
+        except Exception as exc:
+            return f"{type(exc).__name__}: {exc}"
+        self._key = spec.key
+        return None
+
+    def evaluate(self, trajectories: Sequence[np.ndarray], seeds: Sequence[int]) -> list[Outcome]:
+        """Rollouts one after the other (see :func:`rcnmp_opt._evaluation.evaluate_one`)."""
+        return [evaluate_one(self._env, t, s) for t, s in zip(trajectories, seeds, strict=True)]
+
+
+class RayEvaluator:
+    """Evaluates a run's generations on long-lived Ray actors (a :class:`PopulationBackend`).
+
+    Each actor builds the run's environment once and keeps it; candidates go in chunks to
+    whichever actor is free (``in_flight`` chunks queued per actor to hide the round trip) and
+    outcomes come back in candidate order. A rollout that raises or gives NaN/inf is a failed
+    outcome, as everywhere. An actor that dies (a simulator that kills its process) is replaced;
+    the candidates it held are evaluated again one at a time, so the one that kills its actor is
+    identified and told failed (``"the Ray actor died while evaluating candidate <id>"``), and
+    the others count.
+
+    Args:
+        num_actors: actors to start (> 0); None: one per CPU free on the cluster when the first
+            generation is evaluated (at least 1).
+        address: the cluster to join when Ray is not yet connected (see :func:`init_ray`); a
+            Ray started here is shut down by :meth:`close`.
+        actor_options: ``ray.remote`` options of each actor (default ``{"num_cpus": 1}``).
+        in_flight: chunks queued per actor (>= 1).
+        chunk_size: candidates per call (>= 1); None: a generation split into about
+            ``2 x in_flight`` chunks per actor (fewer calls, still balanced).
+        start_timeout_s: seconds to wait for the actors to start and build their environment
+            before raising :class:`EvaluationError` (e.g. when the cluster has no free CPU).
+
+    Example (not run here: it starts Ray)::
+
+        from rcnmp_opt.ray_backend import RayEvaluator, init_ray
+        from rcnmp_opt.runner import optimize
+
+        init_ray("auto")                                     # or nothing: a local Ray
+        with RayEvaluator(num_actors=16) as ev:              # actors reused by both runs
+            for seed in (0, 1):
+                optimize("rcnmp/BottlePassingUR10-v0", "cmaes", budget=400, seed=seed,
+                         backend=ev)
+    """
+
+    def __init__(
+        self,
+        num_actors: int | None = None,
+        *,
+        address: str | None = None,
+        actor_options: Mapping[str, Any] | None = None,
+        in_flight: int = 2,
+        chunk_size: int | None = None,
+        start_timeout_s: float = 300.0,
+    ) -> None:
+        if num_actors is not None and (
+            not isinstance(num_actors, (int, np.integer))
+            or isinstance(num_actors, bool)
+            or num_actors < 1
+        ):
+            raise ValueError(f"num_actors must be a positive integer or None, got {num_actors!r}")
+        if not isinstance(in_flight, int) or in_flight < 1:
+            raise ValueError(f"in_flight must be a positive integer, got {in_flight!r}")
+        if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+            raise ValueError(f"chunk_size must be a positive integer or None, got {chunk_size!r}")
+        if not start_timeout_s > 0:
+            raise ValueError(f"start_timeout_s must be positive, got {start_timeout_s!r}")
+        self._ray = require_ray()
+        self.requested_actors = None if num_actors is None else int(num_actors)
+        self.address = address
+        self.actor_options = {"num_cpus": 1, **dict(actor_options or {})}
+        self.in_flight = in_flight
+        self.chunk_size = chunk_size
+        self.start_timeout_s = float(start_timeout_s)
+        self._actors: list[Any] = []
+        self._spec: EnvSpec | None = None
+        self._started_ray = False
+        self._actor_cls: Any = None
+
+    @property
+    def num_actors(self) -> int:
+        """Actors running now (0 before the first generation and after :meth:`close`)."""
+        return len(self._actors)
+
+    def __enter__(self) -> RayEvaluator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- actors ---------------------------------------------------------------------------------
+    def _new_actor(self) -> Any:
+        if self._actor_cls is None:
+            self._actor_cls = self._ray.remote(**self.actor_options)(_EnvActor)
+        return self._actor_cls.remote()
+
+    def _setup(self, actors: Sequence[Any], spec: EnvSpec) -> None:
+        ray = self._ray
+        refs = [a.setup.remote(spec) for a in actors]
+        try:
+            errors = ray.get(refs, timeout=self.start_timeout_s)
+        except ray.exceptions.GetTimeoutError:
+            free = ray.available_resources().get("CPU", 0)
+            raise EvaluationError(
+                f"{len(actors)} Ray actor(s) did not start and build {spec.make!r} within "
+                f"{self.start_timeout_s:g} s (free CPUs on the cluster: {free:g}); ask for fewer "
+                "actors or add nodes"
+            ) from None
+        except ray.exceptions.RayError as exc:
+            raise EvaluationError(
+                f"a Ray actor failed while building the environment: {exc}"
+            ) from exc
+        error = next((e for e in errors if e is not None), None)
+        if error is not None:  # not a failing rollout: every candidate would fail the same way
+            raise EvaluationError(f"a Ray actor could not build the environment: {error}")
+
+    def _ensure(self, spec: EnvSpec) -> None:
+        if not self._actors:
+            self._started_ray = init_ray(self.address) or self._started_ray
+            n = self.requested_actors
+            if n is None:
+                per_actor = float(self.actor_options.get("num_cpus", 1)) or 1.0
+                free = self._ray.available_resources().get("CPU", 0.0)
+                n = max(1, int(free // per_actor))
+            self._actors = [self._new_actor() for _ in range(n)]
+            self._spec = None
+        if self._spec is None or self._spec.key != spec.key:
+            self._setup(self._actors, spec)
+            self._spec = spec
+
+    def _replace(self, slot: int, spec: EnvSpec) -> None:
+        """A fresh actor (environment built) in place of the dead one at ``slot``."""
+        try:
+            self._ray.kill(self._actors[slot])
+        except Exception:  # already gone
+            pass
+        self._actors[slot] = self._new_actor()
+        self._setup([self._actors[slot]], spec)
+
+    # -- evaluation -----------------------------------------------------------------------------
+    def evaluate(
+        self,
+        spec: EnvSpec,
+        candidate_ids: Sequence[int],
+        trajectories: Sequence[np.ndarray],
+        seeds: Sequence[int],
+    ) -> list[Outcome]:
+        """Outcomes of ``trajectories`` (each (T, d)) reset with ``seeds``, in candidate order.
+
+        Raises:
+            ValueError: the three sequences differ in length.
+            EvaluationError: the actors cannot start or build the environment, or Ray failed
+                otherwise than by an actor dying.
+        """
+        n = len(trajectories)
+        if not len(candidate_ids) == len(seeds) == n:
+            raise ValueError(
+                f"got {len(candidate_ids)} ids, {n} trajectories and {len(seeds)} seeds"
+            )
+        ray = self._ray
+        self._ensure(spec)
+        size = self.chunk_size or max(1, n // (2 * self.in_flight * len(self._actors)))
+        todo = deque(range(k, min(k + size, n)) for k in range(0, n, size))
+        results: list[Outcome | None] = [None] * n
+        running: dict[Any, tuple[int, range]] = {}  # ObjectRef -> (actor slot, its candidates)
+        lost: list[int] = []
+
+        def call(slot: int, idx: Sequence[int]) -> Any:
+            trajs = [trajectories[i] for i in idx]
+            return self._actors[slot].evaluate.remote(trajs, [int(seeds[i]) for i in idx])
+
+        def submit(slot: int) -> None:
+            chunk = todo.popleft()
+            running[call(slot, chunk)] = (slot, chunk)
+
+        for _ in range(self.in_flight):
+            for slot in range(len(self._actors)):
+                if todo:
+                    submit(slot)
+        while running:
+            (ref,), _ = ray.wait(list(running), num_returns=1)
+            slot, chunk = running.pop(ref)
+            try:
+                for i, outcome in zip(chunk, ray.get(ref), strict=True):
+                    results[i] = outcome
+            except ray.exceptions.RayActorError:
+                # The actor died: every chunk queued on it is lost; evaluated again below.
+                queued = [r for r, (s, _) in running.items() if s == slot]
+                lost += [*chunk, *(i for r in queued for i in running.pop(r)[1])]
+                self._replace(slot, spec)
+            except ray.exceptions.RayError as exc:
+                ids = ", ".join(str(candidate_ids[i]) for i in chunk)
+                raise EvaluationError(f"evaluating candidates {ids} failed on Ray: {exc}") from exc
+            while todo and sum(s == slot for s, _ in running.values()) < self.in_flight:
+                submit(slot)
+        for i in sorted(lost):  # one at a time: the candidate that kills its actor is found
+            try:
+                (results[i],) = ray.get(call(0, [i]))
+            except ray.exceptions.RayActorError:
+                self._replace(0, spec)
+                results[i] = Outcome(
+                    math.nan,
+                    False,
+                    {},
+                    f"the Ray actor died while evaluating candidate {candidate_ids[i]}",
+                )
+        return [r for r in results if r is not None]
+
+    def close(self) -> None:
+        """Stop the actors (and the Ray this evaluator started); it can be used again after."""
+        for actor in self._actors:
+            try:
+                self._ray.kill(actor)
+            except Exception:  # already gone, or Ray shut down under us
+                pass
+        self._actors, self._spec = [], None
+        if self._started_ray:
+            self._ray.shutdown()
+            self._started_ray = False
+
+
+# ---------------------------------------------------------------------------------- sweeps
+
+
+@dataclass(frozen=True)
+class RunJob:
+    """One run of a sweep: the arguments of :func:`rcnmp_opt.runner.optimize`.
+
+    Attributes:
+        out: the run folder on the driver's machine.
+        workers: rollout worker processes inside the task (the task reserves that many CPUs);
+            None or 1: rollouts in the task's process.
+    """
+
+    env: str
+    algo: str
+    seed: int
+    budget: int
+    out: str
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    settings: dict[str, Any] = field(default_factory=dict)
+    resume: bool = False
+    workers: int | None = None
+    reset_seed: str = "run"
+
+    @property
+    def name(self) -> str:
+        """``algo on env, seed k`` (for messages)."""
+        return f"{self.algo} on {self.env}, seed {self.seed}"
+
+
+def _read_files(folder: Path) -> dict[str, bytes]:
+    return {
+        n: (folder / n).read_bytes() for n in (*_RUN_FILES, _CHECKPOINT) if (folder / n).is_file()
+    }
+
+
+def _write_files(folder: Path, files: Mapping[str, bytes]) -> None:
+    from rcnmp_opt.checkpoint import atomic_write_bytes
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in sorted(files, key=lambda n: n == _CHECKPOINT):  # the checkpoint last
+        atomic_write_bytes(folder / name, files[name])
+
+
+def _run_job(
+    job: RunJob, probe: tuple[str, str], shipped: Mapping[str, bytes] | None
+) -> tuple[int, dict[str, bytes] | None]:
+    """The task: ``optimize`` into the run folder when this node sees it (the probe file reads
+    back), else into a scratch folder whose files are returned. Returns (failed rollouts,
+    files or None)."""
+    from rcnmp_opt.runner import optimize
+
+    path, token = probe
+    try:
+        direct = Path(path).read_text() == token
+    except OSError:
+        direct = False
+    with tempfile.TemporaryDirectory(prefix="rcnmp-ray-") as scratch:
+        out = Path(job.out) if direct else Path(scratch) / "run"
+        if not direct and shipped:
+            _write_files(out, shipped)
+        result = optimize(
+            job.env,
+            job.algo,
+            budget=job.budget,
+            seed=job.seed,
+            out=out,
+            workers=job.workers,
+            resume=job.resume,
+            env_kwargs=job.env_kwargs,
+            settings=job.settings,
+            reset_seed=job.reset_seed,  # type: ignore[arg-type]
+        )
+        return len(result.failures), None if direct else _read_files(out)
+
+
+def run_on_ray(
+    jobs: Sequence[RunJob],
+    root: str | os.PathLike[str],
+    *,
+    on_done: Callable[[RunJob, int], None] | None = None,
+) -> list[int]:
+    """Run every job as a Ray task (Ray must be connected: :func:`init_ray`); their run folders
+    end up on this machine as if run here. Returns the failed-rollout count of each job.
+
+    Args:
+        jobs: the runs; their ``out`` folders lie under ``root``.
+        root: the sweep folder (a probe file there tells tasks whether they can write directly).
+        on_done: called on the driver with each job and its failed-rollout count as it finishes.
+
+    Raises:
+        EvaluationError: a run raised or its worker died (naming the run); the runs still going
+            are cancelled, the finished ones are in their folders.
+    """
+    ray = require_ray()
+    if not ray.is_initialized():
+        raise EvaluationError("Ray is not connected: call rcnmp_opt.ray_backend.init_ray() first")
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    jobs = [replace(job, out=str(Path(job.out).resolve())) for job in jobs]  # tasks' cwd differ
+    probe = (str((root / _PROBE).resolve()), secrets.token_hex(16))
+    Path(probe[0]).write_text(probe[1])
+    task = ray.remote(max_retries=0)(_run_job)  # a crashed run is reported, not rerun
+    pending: dict[Any, int] = {}
+    failed = [0] * len(jobs)
+    try:
+        for k, job in enumerate(jobs):
+            out = Path(job.out)
+            shipped = _read_files(out) if job.resume and out.is_dir() else None
+            cpus = max(1, job.workers or 1)
+            pending[task.options(num_cpus=cpus).remote(job, probe, shipped)] = k
+        while pending:
+            (ref,), _ = ray.wait(list(pending), num_returns=1)
+            k = pending.pop(ref)
+            job = jobs[k]
+            try:
+                failed[k], files = ray.get(ref)
+            except ray.exceptions.RayTaskError as exc:
+                cause = exc.cause if exc.cause is not None else exc
+                raise EvaluationError(
+                    f"run {job.name} failed on the Ray cluster: {type(cause).__name__}: {cause}"
+                ) from exc
+            except ray.exceptions.RayError as exc:
+                raise EvaluationError(
+                    f"the Ray worker of run {job.name} died ({type(exc).__name__}); a rollout "
+                    "that kills its process? Run it with workers > 1 to find the candidate"
+                ) from exc
+            if files is not None:
+                _write_files(Path(job.out), files)
+            if on_done is not None:
+                on_done(job, failed[k])
+    finally:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        Path(probe[0]).unlink(missing_ok=True)
+    return failed
