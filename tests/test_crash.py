@@ -29,7 +29,10 @@ CASES = {
     ),
     "cmaes": dict(population_size=20, n_basis=5),
 }
-BUDGET, SEED = 160, 3
+SEED = 3
+# Per algorithm: rollout budget, most history lines to wait past the last kill, longest extra
+# delay (s). CMA-ES generations take milliseconds, so its run is longer and its kills quicker.
+KILLS = {"rcnmp": (160, 2, 0.4), "cmaes": (1000, 8, 0.01)}
 
 # Runs the CLI with the checkpoint write stalled half-way: the temporary file is half written
 # when the test kills the process, as a crash during the write would leave it.
@@ -63,7 +66,7 @@ def _argv(algo: str, out: Path) -> list[str]:
         "--algo",
         algo,
         "--budget",
-        str(BUDGET),
+        str(KILLS[algo][0]),
         "--seed",
         str(SEED),
         "--out",
@@ -98,7 +101,8 @@ def _kill_when(proc: subprocess.Popen, ready, timeout: float = 90.0) -> bool:
 @pytest.mark.parametrize("algo", sorted(CASES))
 def test_random_sigkills_then_resume_equal_the_uninterrupted_run(algo: str, tmp_path: Path):
     full = tmp_path / "full"
-    optimize(ENV, algo, budget=BUDGET, seed=SEED, out=full, settings=CASES[algo])
+    budget, max_extra, max_delay = KILLS[algo]
+    optimize(ENV, algo, budget=budget, seed=SEED, out=full, settings=CASES[algo])
     out = tmp_path / "killed"
     history = out / "history.jsonl"
     rng = np.random.default_rng(0)
@@ -117,8 +121,8 @@ def test_random_sigkills_then_resume_equal_the_uninterrupted_run(algo: str, tmp_
     kills = 0
     for _ in range(4):
         before = history.read_bytes().count(b"\n") if history.exists() else 0
-        extra = int(rng.integers(0, 2))
-        delay = float(rng.uniform(0.0, 0.4))
+        extra = int(rng.integers(1, max_extra + 1))
+        delay = float(rng.uniform(0.0, max_delay))
         proc = subprocess.Popen(
             [*cli, *_argv(algo, out), "--resume"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
         )
