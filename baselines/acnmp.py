@@ -48,6 +48,7 @@ import torch
 from rcnmp_opt.base import Evaluation, Proposal
 from rcnmp_opt.baselines._cnmp_net import train_steps
 from rcnmp_opt.baselines.cnmp import CNMP, CNMPConfig, _check_float, _check_int
+from rcnmp_opt.optimizer import torch_threads
 
 __all__ = ["ACNMP", "ACNMPConfig"]
 
@@ -154,6 +155,10 @@ class ACNMP(CNMP):
         self.optimizer.step()
 
     def _update(self, batch: list[Evaluation]) -> None:
+        with torch_threads(self.config.num_threads):
+            self._update_model(batch)
+
+    def _update_model(self, batch: list[Evaluation]) -> None:
         self._ensure_trained()
         c = self.config
         adv = self._advantages(batch)

@@ -34,6 +34,7 @@ from rcnmp_opt.baselines._cnmp_net import (
     train_steps,
 )
 from rcnmp_opt.operators import smooth_noise
+from rcnmp_opt.optimizer import torch_threads
 
 __all__ = ["CNMP", "CNMPConfig"]
 
@@ -79,8 +80,10 @@ class CNMPConfig(BaseConfig):
     """Training samples per mini-batch step."""
     learning_rate: float = 1e-3
     """Adam learning rate."""
-    train_steps: int = 2000
-    """Mini-batch steps of the initial training on the demonstrations (done at the first ask)."""
+    train_steps: int = 1000
+    """Mini-batch steps of the initial training on the demonstrations (done at the first ask).
+    1000 fit the straight line of the bottle task and the via-point task's zeros to within
+    3 mm (2000 gave no better fit, at twice the time); several demonstrations may need more."""
     retrain_steps: int = 200
     """Supervised mini-batch steps on the training set after each generation."""
     noise_sigma: float = 0.05
@@ -93,6 +96,10 @@ class CNMPConfig(BaseConfig):
     """Best trajectories of each generation added to the training set (0: never add)."""
     max_added: int = 20
     """Most added trajectories kept (the best by reward); the demonstrations are always kept."""
+    num_threads: int | None = 1
+    """Torch intra-op threads while training and decoding (restored afterwards); None leaves
+    torch's setting alone. The networks are small: on 2 shared cores one thread made 80
+    BottlePassing2D rollouts 4.7x faster than torch's default of two (66 s to 14 s)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -105,6 +112,8 @@ class CNMPConfig(BaseConfig):
             _check_int(self, name, 1)
         for name in ("train_steps", "retrain_steps", "n_elite", "max_added"):
             _check_int(self, name, 0)
+        if self.num_threads is not None:
+            _check_int(self, "num_threads", 1)
         if self.noise_degree >= self.noise_knots:
             raise ValueError(
                 f"noise_degree must be below noise_knots ({self.noise_knots}), "
@@ -227,10 +236,11 @@ class CNMP(BaseOptimizer):
         elif obs_t is None or obs_y is None:
             raise ValueError("give both obs_t and obs_y, or neither")
         obs_x, obs_y_t = self._observations(obs_t, obs_y)
-        self._ensure_trained()
-        self.net.eval()
-        with torch.no_grad():
-            mean, std = self._predict_tensor(obs_x, obs_y_t)
+        with torch_threads(self.config.num_threads):
+            self._ensure_trained()
+            self.net.eval()
+            with torch.no_grad():
+                mean, std = self._predict_tensor(obs_x, obs_y_t)
         return mean.double().numpy(), std.double().numpy()
 
     def sample(self, n: int, condition: Any = None) -> np.ndarray:
@@ -280,9 +290,10 @@ class CNMP(BaseOptimizer):
         self._added, self._added_rewards = trajs[keep], rewards[keep]
 
     def _update(self, batch: list[Evaluation]) -> None:
-        self._ensure_trained()
-        self._add_elites(batch)
-        self._train(self.config.retrain_steps)
+        with torch_threads(self.config.num_threads):
+            self._ensure_trained()
+            self._add_elites(batch)
+            self._train(self.config.retrain_steps)
 
     def _algo_state(self) -> dict[str, Any]:
         return {
