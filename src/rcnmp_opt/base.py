@@ -38,6 +38,7 @@ __all__ = [
     "OptimizeResult",
     "Proposal",
     "as_trajectories",
+    "check_positive_int",
 ]
 
 
@@ -106,10 +107,10 @@ class BaseConfig:
     """Stop once a reward at least this high has been told (None: no target)."""
 
     def __post_init__(self) -> None:
-        _check_positive(self, "population_size")
+        check_positive_int(self, "population_size")
         for name in ("max_evaluations", "max_generations"):
             if getattr(self, name) is not None:
-                _check_positive(self, name)
+                check_positive_int(self, name)
         if self.target_reward is not None and not math.isfinite(self.target_reward):
             raise ValueError(f"target_reward must be finite, got {self.target_reward!r}")
 
@@ -137,7 +138,7 @@ class BaseConfig:
         return dataclasses.asdict(self)
 
 
-def _check_positive(config: Any, name: str) -> None:
+def check_positive_int(config: Any, name: str) -> None:
     value = getattr(config, name)
     if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")

@@ -36,7 +36,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from rcnmp_opt.base import BaseConfig, BaseOptimizer, Evaluation, Proposal
+from rcnmp_opt.base import BaseConfig, BaseOptimizer, Evaluation, Proposal, check_positive_int
 from rcnmp_opt.model import RCNMP, init_weights, sample_batch
 from rcnmp_opt.operators import crossover_latents, draw_cuts, smooth_noise
 from rcnmp_opt.replay import ReplayBuffer
@@ -176,7 +176,7 @@ class RCNMPConfig(BaseConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         for name in ("latent_dim", "obs_max", "n_targets", "batch_size", "mutation_knots"):
-            _positive_int(self, name)
+            check_positive_int(self, name)
         for name in (
             "train_steps",
             "train_steps_first",
@@ -191,14 +191,14 @@ class RCNMPConfig(BaseConfig):
             raise ValueError(
                 f"replay_keep_random must be >= 0 or None, got {self.replay_keep_random}"
             )
-        _positive_int(self, "replay_capacity")
-        _positive_int(self, "elite_count")
+        check_positive_int(self, "replay_capacity")
+        check_positive_int(self, "elite_count")
         if self.time_features != 0:
-            _positive_int(self, "time_features")
+            check_positive_int(self, "time_features")
             if self.time_features < 2:
                 raise ValueError(f"time_features must be 0 or >= 2, got {self.time_features}")
         if self.initial_knots is not None:
-            _positive_int(self, "initial_knots")
+            check_positive_int(self, "initial_knots")
             if not 1 <= self.mutation_degree < self.initial_knots:
                 raise ValueError("mutation_degree must be in [1, initial_knots - 1]")
         if not 0.0 <= self.train_elite_share <= 1.0:
@@ -256,7 +256,7 @@ class RCNMPConfig(BaseConfig):
         if not 1 <= self.mutation_degree < self.mutation_knots:
             raise ValueError("mutation_degree must be in [1, mutation_knots - 1]")
         if self.num_threads is not None:
-            _positive_int(self, "num_threads")
+            check_positive_int(self, "num_threads")
         if self.device not in ("cpu", "cuda", "auto") and not self.device.startswith("cuda:"):
             raise ValueError(f"device must be 'cpu', 'cuda[:N]' or 'auto', got {self.device!r}")
 
@@ -375,12 +375,6 @@ def _mean_ranks(r: np.ndarray) -> np.ndarray:
     _, inverse, counts = np.unique(r, return_inverse=True, return_counts=True)
     sums = np.bincount(inverse, weights=ranks)
     return sums[inverse] / counts[inverse]
-
-
-def _positive_int(config: Any, name: str) -> None:
-    value = getattr(config, name)
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
 
 
 class RCNMPOptimizer(BaseOptimizer):
