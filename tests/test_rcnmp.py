@@ -127,7 +127,8 @@ def test_replay_keeps_last_best_and_random_and_never_loses_the_best() -> None:
 # ---------------------------------------------------------------------------------- optimizer
 def test_config_defaults_presets_and_validation() -> None:
     c = RCNMPConfig()
-    assert (c.latent_dim, c.beta, c.population_size, c.obs_max) == (16, 0.01, 40, 5)
+    assert (c.latent_dim, c.beta, c.population_size, c.obs_max) == (16, 0.05, 40, 5)
+    assert (c.decoder_basis, c.reward_features, c.learning_rate) == (32, 16, 3e-3)
     assert c.encoder_layers == (128, 128, 64, 32, 16)
     assert c.mutation_scale(0) == 0.1 and c.mutation_scale(100) == 0.01
     v = RCNMPConfig.via_points()

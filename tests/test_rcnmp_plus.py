@@ -42,6 +42,8 @@ def test_paper_preset_is_the_design_table() -> None:
     assert p.crossover_range == (0.05, 0.75)  # [10, 150) of 200
     assert (p.replay_keep_last, p.replay_keep_best, p.replay_keep_random) == (10, 1, 2)
     assert p.replay_keep_elite == 0 and p.train_elite_share == 0.0 and p.time_features == 0
+    assert (p.decoder_basis, p.reward_features, p.learning_rate) == (0, 0, 1e-3)
+    assert p.crossover_mutation == 1.0
     assert p.initial_knots is None and p.initial_noise is None
     v = RCNMPConfig.via_points_paper()
     assert (v.latent_dim, v.beta, v.population_size) == (4, 1.0, 20)
@@ -51,6 +53,7 @@ def test_paper_preset_is_the_design_table() -> None:
     assert v.crossover_range == (0.2, 0.8)  # [40, 160) of 200
     assert (v.replay_keep_last, v.replay_keep_random) == (15, None)
     assert v.normalize_trajectories == "none" and v.time_features == 0
+    assert (v.decoder_basis, v.reward_features, v.crossover_mutation) == (0, 0, 1.0)
     # the improved presets differ from the published ones only in RC-NMP+ fields
     assert RCNMPConfig.via_points().latent_dim == 4
     assert RCNMPConfig().latent_sampling == "elite" == RCNMPConfig.via_points().latent_sampling
@@ -67,6 +70,11 @@ def test_new_fields_are_validated() -> None:
         dict(replay_keep_elite=-1),
         dict(elite_latent_scale=-0.1),
         dict(normalize_trajectories="median"),
+        dict(decoder_basis=1),
+        dict(decoder_basis=-2),
+        dict(reward_features=1),
+        dict(time_features=8, decoder_basis=16),
+        dict(crossover_mutation=-0.5),
     ):
         with pytest.raises(ValueError):
             RCNMPConfig(**bad)
@@ -222,3 +230,85 @@ def test_fidelity_misuse_raises() -> None:
         conditional_fidelity(opt, quantiles=(1.5,))
     with pytest.raises(ValueError, match="n_samples"):
         conditional_fidelity(opt, n_samples=0)
+
+
+# ------------------------------------------------------------ basis decoder, reward features
+def test_basis_decoder_is_bumps_of_time_times_weights_of_z_and_r() -> None:
+    model = RCNMP(dim=2, latent_dim=3, encoder_layers=(8,), decoder_layers=(8,), decoder_basis=6)
+    assert model.decoder[0][0].in_features == 3 + 1  # z and r: no time input
+    t = torch.linspace(0, 1, 40)
+    phi = model.basis(t)
+    assert phi.shape == (40, 6)
+    torch.testing.assert_close(phi.sum(-1), torch.ones(40))
+    assert int(phi[0].argmax()) == 0 and int(phi[-1].argmax()) == 5
+    z, r = torch.randn(4, 3), torch.rand(4, 1)
+    mean, std = model.decode(z, t, r)
+    w = model.decoder(torch.cat([z, r], dim=-1)).view(4, 4, 6)  # (B, mean + raw std, K)
+    torch.testing.assert_close(mean, torch.einsum("nk,bck->bnc", phi, w[:, :2]))
+    assert bool((std > 0).all())
+    # a per-time latent equal at every time point decodes as the per-sample one (crossover)
+    same, _ = model.decode(z[:, None, :].expand(-1, 40, -1), t, r)
+    torch.testing.assert_close(same, mean)
+    # and a switch of latent at a time point switches the weights there
+    z_time = torch.cat([z[:1, None].expand(-1, 20, -1), z[1:2, None].expand(-1, 20, -1)], 1)
+    mixed, _ = model.decode(z_time, t, r[:1])
+    a, _ = model.decode(z[:1], t, r[:1])
+    b, _ = model.decode(z[1:2], t, r[:1])
+    torch.testing.assert_close(mixed[:, :20], a[:, :20])
+    torch.testing.assert_close(mixed[:, 20:], b[:, 20:])
+    for bad in (dict(decoder_basis=1), dict(reward_features=1), dict(time_features=4)):
+        with pytest.raises(ValueError):
+            RCNMP(
+                dim=1,
+                latent_dim=2,
+                encoder_layers=(8,),
+                decoder_layers=(8,),
+                **bad | {"decoder_basis": bad.get("decoder_basis", 6)},
+            )
+
+
+def test_reward_features_feed_gaussian_bumps_of_the_condition() -> None:
+    model = RCNMP(dim=1, latent_dim=2, encoder_layers=(8,), decoder_layers=(8,), reward_features=5)
+    feats = model._reward(torch.tensor([[0.0], [0.5], [1.0]]))
+    assert feats.shape == (3, 6) and int(feats[2, 1:].argmax()) == 4
+    assert model.decoder[0][0].in_features == 2 + 6 + 1  # z, r and its bumps, t
+
+
+def _reconstruction_error(**cfg) -> float:
+    """Mean distance between twelve distinct smooth trajectories and what a model trained on
+    them for 600 steps decodes for each at its own rank condition and posterior mean."""
+    rng = np.random.default_rng(3)
+    t = np.linspace(0, 1, 60)
+    trajs = np.stack(
+        [np.sin(2 * np.pi * (f * t + p))[:, None] * a for f, p, a in rng.uniform(0.3, 1.5, (12, 3))]
+    )
+    opt = RCNMPOptimizer(trajs, seed=0, train_steps_first=600, **cfg)
+    cands = opt.ask(n=12)
+    opt.tell(cands, list(np.arange(12.0)))  # twelve distinct rewards
+    mu, _ = opt.encode_entries(np.arange(12), torch.Generator().manual_seed(0))
+    conds = opt.normalized_rewards()
+    rec = np.stack([opt.decode(mu[i : i + 1], float(conds[i]))[0] for i in range(12)])
+    return float(np.abs(rec - opt.buffer.trajectories).mean())
+
+
+def test_basis_decoder_and_reward_features_reproduce_the_buffer_far_better() -> None:
+    paper_net = dict(decoder_basis=0, reward_features=0, learning_rate=1e-3, beta=0.01)
+    improved, plain = _reconstruction_error(), _reconstruction_error(**paper_net)
+    assert improved < 0.4 * plain, (improved, plain)
+    only_basis = _reconstruction_error(reward_features=0)
+    assert improved < 0.6 * only_basis, (improved, only_basis)  # the reward bumps matter too
+
+
+def test_crossover_mutation_scales_only_the_childrens_noise() -> None:
+    # identical up to the second ask: the first population has no children
+    proposals = {}
+    for scale in (0.0, 0.5, 1.0):
+        opt = _told(generations=1, crossover_fraction=0.5, crossover_mutation=scale)
+        proposals[scale] = np.stack([c.trajectory for c in opt.ask()])
+    n_cross = 6  # half of the 12, an even number
+    samples = {k: v[:-n_cross] for k, v in proposals.items()}
+    children = {k: v[-n_cross:] for k, v in proposals.items()}
+    np.testing.assert_array_equal(samples[0.0], samples[1.0])  # the samples keep their noise
+    assert np.abs(children[1.0] - children[0.0]).max() > 1e-3
+    # the same normal draws scaled: the half-noise children lie halfway
+    np.testing.assert_allclose(children[0.5], 0.5 * (children[0.0] + children[1.0]), atol=1e-12)

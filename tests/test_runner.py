@@ -23,6 +23,7 @@ from rcnmp_opt.algorithms import (
     parse_settings,
 )
 from rcnmp_opt.baselines.cmaes import CMAES
+from rcnmp_opt.diagnostics import conditional_fidelity
 from rcnmp_opt.envs.bottle2d import BottlePassing2DEnv
 from rcnmp_opt.runner import (
     HISTORY_FIELDS,
@@ -290,3 +291,30 @@ def test_algorithm_registry_and_settings() -> None:
         parse_setting("novalue")
     with pytest.raises(ValueError, match="twice"):
         parse_settings(["a=1", "a=2"])
+
+
+# ------------------------------------------------------------------------------ fidelity log
+def test_rcnmp_runs_log_the_conditional_fidelity_and_plot_draws_it(tmp_path: Path) -> None:
+    from matplotlib.image import imread
+
+    from rcnmp_opt.plotting import plot_dir
+
+    out = tmp_path / "rcnmp"
+    opt = rcnmp_opt.RCNMPOptimizer.from_env(gym.make(ENV), seed=0, **TINY_RCNMP)
+    res = optimize(ENV, opt, budget=60, seed=0, out=out)
+    rows = _history(out)
+    assert len(rows) == res.generations >= 2
+    for row in rows:
+        assert [f["quantile"] for f in row["fidelity"]] == [0.25, 0.5, 0.75, 1.0]
+        assert all(f["distance"] >= 0 and f["spread"] >= 0 for f in row["fidelity"])
+    # the logged figure is the diagnostic of the optimizer as it stands after that tell
+    again = conditional_fidelity(opt)
+    assert [f["distance"] for f in again] == [f["distance"] for f in rows[-1]["fidelity"]]
+    cma = tmp_path / "cmaes"
+    optimize(ENV, "cmaes", budget=40, seed=0, out=cma)
+    assert all(row["fidelity"] is None for row in _history(cma))
+
+    (tall,) = [p for p in plot_dir(out) if p.name == "learning_curve.png"]
+    (short,) = [p for p in plot_dir(cma) if p.name == "learning_curve.png"]
+    # a second row of panels below the learning curve: the fidelity against rollouts
+    assert imread(tall).shape[0] > 1.8 * imread(short).shape[0]

@@ -8,6 +8,18 @@
 - Time features (not in the paper, off by default): ``t`` can be given to both networks together
   with ``time_features`` Gaussian bumps centred evenly on ``[0, 1]``; a ReLU MLP fed the bare
   scalar ``t`` needs many steps to bend its output in time, bumps make that a linear readout.
+- Basis decoder (not in the paper, RC-NMP+ default): with ``decoder_basis = K > 0`` the decoder
+  MLP maps ``(z, r)`` to the weights of ``K`` normalized Gaussian bumps of time per output (mean
+  and raw std of every dimension), and ``y_t`` is the bumps at ``t`` times those weights. The
+  output is linear in fixed smooth functions of time, so a trajectory is reproduced in a few
+  hundred steps where the MLP of the bare ``t`` needs thousands (its spectral bias), and one
+  decoder pass per sample serves every time point. A per-time ``z`` (crossover) still works:
+  the weights are taken at each time point from that point's ``z``.
+- Reward features (not in the paper, RC-NMP+ default): the decoder's reward input can be given
+  with ``reward_features`` Gaussian bumps of ``r`` besides ``r``. Rank conditions of a buffer
+  of N entries lie 1 / (N - 1) apart and the decoder must map neighbouring ones to unrelated
+  trajectories; from the bare scalar an MLP learns such a sharp function slowly, from bumps it
+  is a linear readout.
 - Loss: Gaussian negative log-likelihood of the targets plus ``beta * KL(q(z | O, r) || N(0, I))``
   (paper eq. 2).
 
@@ -69,6 +81,11 @@ class RCNMP(nn.Module):
         time_features: Gaussian bumps of ``t`` added to the networks' time input (0: the bare
             ``t`` only, as in the paper); bump ``k`` is ``exp(-(t - c_k)^2 / (2 w^2))`` with
             centres ``c_k`` evenly on [0, 1] and ``w`` their spacing.
+        decoder_basis: 0 (the paper's decoder of ``(z, t, r)``) or the number ``K >= 2`` of
+            normalized Gaussian bumps of time (centres evenly on [0, 1], width their spacing,
+            summing to one at every ``t``) whose weights the decoder computes from ``(z, r)``.
+        reward_features: Gaussian bumps of the reward condition added to the decoder's input
+            (0: the bare ``r``, as in the paper), laid out like the time bumps.
 
     >>> model = RCNMP(dim=2, latent_dim=4, encoder_layers=(16,), decoder_layers=(16,))
     >>> z = torch.zeros(3, 4)
@@ -85,33 +102,50 @@ class RCNMP(nn.Module):
         decoder_layers: Sequence[int] = (128, 128, 64, 32),
         std_floor: float = 1e-3,
         time_features: int = 0,
+        decoder_basis: int = 0,
+        reward_features: int = 0,
     ) -> None:
         super().__init__()
         if dim < 1 or latent_dim < 1:
             raise ValueError(f"dim and latent_dim must be positive, got {dim}, {latent_dim}")
         if time_features < 0 or time_features == 1:
             raise ValueError(f"time_features must be 0 or at least 2, got {time_features}")
+        if decoder_basis < 0 or decoder_basis == 1:
+            raise ValueError(f"decoder_basis must be 0 or at least 2, got {decoder_basis}")
+        if reward_features < 0 or reward_features == 1:
+            raise ValueError(f"reward_features must be 0 or at least 2, got {reward_features}")
+        if decoder_basis and time_features:
+            raise ValueError("time_features feed the time input, which decoder_basis removes")
         if not encoder_layers or not decoder_layers:
             raise ValueError("encoder_layers and decoder_layers need at least one hidden layer")
         self.dim, self.latent_dim, self.std_floor = dim, latent_dim, std_floor
-        self.time_features = time_features
-        n_t = 1 + time_features
+        self.time_features, self.decoder_basis = time_features, decoder_basis
+        self.reward_features = reward_features
+        n_t, n_r = 1 + time_features, 1 + reward_features
         self.encoder = _mlp([1 + n_t + dim, *encoder_layers])
         self.mean_head = nn.Linear(encoder_layers[-1], latent_dim)
         self.logvar_head = nn.Linear(encoder_layers[-1], latent_dim)
+        dec_in, dec_out = latent_dim + n_r + n_t, 2 * dim
+        if decoder_basis:
+            dec_in, dec_out = latent_dim + n_r, 2 * dim * decoder_basis
         self.decoder = nn.Sequential(
-            _mlp([latent_dim + 1 + n_t, *decoder_layers]), nn.Linear(decoder_layers[-1], 2 * dim)
+            _mlp([dec_in, *decoder_layers]), nn.Linear(decoder_layers[-1], dec_out)
         )
 
     def _time(self, t: torch.Tensor) -> torch.Tensor:
         """Time input (..., 1) -> (..., 1 + time_features): ``t`` and its Gaussian bumps."""
-        if not self.time_features:
-            return t
-        # computed here, not stored: a buffer would be left uninitialized by ``to_empty``
-        centres = torch.linspace(0.0, 1.0, self.time_features, device=t.device, dtype=t.dtype)
-        width = 1.0 / (self.time_features - 1)
-        bumps = torch.exp(-0.5 * ((t - centres) / width) ** 2)
-        return torch.cat([t, bumps], dim=-1)
+        return _with_bumps(t, self.time_features)
+
+    def _reward(self, r: torch.Tensor) -> torch.Tensor:
+        """Decoder's reward input (..., 1) -> (..., 1 + reward_features)."""
+        return _with_bumps(r, self.reward_features)
+
+    def basis(self, t: torch.Tensor) -> torch.Tensor:
+        """Decoder bumps of times ``t`` (...,) -> (..., decoder_basis), each row summing to 1."""
+        k = self.decoder_basis
+        centres = torch.linspace(0.0, 1.0, k, device=t.device, dtype=t.dtype)
+        phi = torch.exp(-0.5 * ((t[..., None] - centres) * (k - 1)) ** 2)
+        return phi / phi.sum(-1, keepdim=True)
 
     def encode(
         self,
@@ -149,10 +183,28 @@ class RCNMP(nn.Module):
         if t.ndim == 1:
             t = t[None, :, None].expand(B, -1, -1)
         n_t = t.shape[1]
+        if self.decoder_basis:
+            return self._decode_basis(z, t, reward)
         if z.ndim == 2:
             z = z[:, None, :].expand(-1, n_t, -1)
-        r = reward[:, None, :].expand(-1, n_t, -1)
+        r = self._reward(reward)[:, None, :].expand(-1, n_t, -1)
         out = self.decoder(torch.cat([z, self._time(t), r], dim=-1))
+        mean, raw_std = out.split(self.dim, dim=-1)
+        return mean, F.softplus(raw_std) + self.std_floor
+
+    def _decode_basis(
+        self, z: torch.Tensor, t: torch.Tensor, reward: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        phi = self.basis(t[..., 0])  # (B, n_t, K)
+        B, n_t, K = phi.shape
+        reward = self._reward(reward)
+        if z.ndim == 2:  # one decoder pass per sample, shared by its time points
+            w = self.decoder(torch.cat([z, reward], dim=-1)).view(B, 2 * self.dim, K)
+            out = torch.einsum("bnk,bck->bnc", phi, w)
+        else:  # per-time latents: the weights of each time point from its own z
+            r = reward[:, None, :].expand(-1, n_t, -1)
+            w = self.decoder(torch.cat([z, r], dim=-1)).view(B, n_t, 2 * self.dim, K)
+            out = torch.einsum("bnk,bnck->bnc", phi, w)
         mean, raw_std = out.split(self.dim, dim=-1)
         return mean, F.softplus(raw_std) + self.std_floor
 
@@ -172,6 +224,16 @@ class RCNMP(nn.Module):
 
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def _with_bumps(x: torch.Tensor, n: int) -> torch.Tensor:
+    """``x`` (..., 1) and ``n`` Gaussian bumps of it (centres evenly on [0, 1], width their
+    spacing) -> (..., 1 + n); ``x`` alone when ``n`` is 0. Computed on the fly, not stored: a
+    buffer would be left uninitialized by ``to_empty``."""
+    if not n:
+        return x
+    centres = torch.linspace(0.0, 1.0, n, device=x.device, dtype=x.dtype)
+    return torch.cat([x, torch.exp(-0.5 * ((x - centres) * (n - 1)) ** 2)], dim=-1)
 
 
 def init_weights(module: nn.Module, generator: torch.Generator) -> None:

@@ -75,8 +75,18 @@ class RCNMPConfig(BaseConfig):
     the paper; see :class:`~rcnmp_opt.model.RCNMP`). Off by default: with 16 bumps the fit of
     a generation's 200 steps did not improve measurably, and prior samples covered only 69% of
     the paper's IV.A demonstrations (82% without)."""
-    beta: float = 0.01
-    """Weight of the KL term of the loss (paper eq. 2)."""
+    decoder_basis: int = 32
+    """0: the paper's decoder of ``(z, t, r)``; ``K >= 2``: the decoder computes from ``(z, r)``
+    the weights of ``K`` normalized Gaussian bumps of time (see :class:`~rcnmp_opt.model.RCNMP`).
+    With the reward bumps below it is what lets the model reproduce the buffer's best
+    trajectories within a generation's training steps (``benchmarks/results/ablation``)."""
+    reward_features: int = 16
+    """Gaussian bumps of the reward condition given to the decoder besides ``r`` (0: ``r``
+    alone, the paper; see :class:`~rcnmp_opt.model.RCNMP`)."""
+    beta: float = 0.05
+    """Weight of the KL term of the loss (paper eq. 2; the published bottle setting is 0.01).
+    With the basis decoder 0.01 let the posteriors drift so far from ``N(0, I)`` that twenty
+    prior samples covered 36-64% of the paper's IV.A demonstrations; 0.05 covers 99%."""
 
     # --- training ------------------------------------------------------------------------------
     obs_max: int = 5
@@ -85,13 +95,14 @@ class RCNMPConfig(BaseConfig):
     """Target points per training sample (the horizon or more: every time point)."""
     batch_size: int = 32
     """Training samples per step."""
-    learning_rate: float = 1e-3
-    """Adam step size. The original used 1e-4 with one sample per step; mini-batches allow more."""
+    learning_rate: float = 3e-3
+    """Adam step size. The original used 1e-4 with one sample per step; mini-batches allow more
+    (the published presets use 1e-3; the basis decoder trains stably at 3e-3)."""
     train_steps_first: int = 400
     """Training steps after the first generation (from scratch)."""
     train_steps: int = 200
     """Training steps after every later generation (warm start)."""
-    normalize_trajectories: Literal["none", "mean", "best"] = "mean"
+    normalize_trajectories: Literal["none", "mean", "best"] = "best"
     """What the network models: raw trajectories (``"none"``), or deviations from the buffer's
     per-time mean (``"mean"``) or from its best trajectory (``"best"``), divided by their spread."""
     normalize_floor: float = 0.01
@@ -135,6 +146,9 @@ class RCNMPConfig(BaseConfig):
     """Cut time drawn uniformly in this range of normalized time (paper: [10, 150) of 200)."""
     mutation: bool = True
     """Ablation switch: without it candidates are decoded as they are (paper Fig. 4)."""
+    crossover_mutation: float = 1.0
+    """Mutation noise of crossover children relative to that of decoded samples (1.0: the
+    same, the paper; 0: children are the recombined parents as decoded)."""
     mutation_sigma: float = 0.1
     """Standard deviation of the mutation's noise knots at generation 0 (trajectory units)."""
     mutation_decay: float = 0.002
@@ -197,6 +211,16 @@ class RCNMPConfig(BaseConfig):
             check_positive_int(self, "time_features")
             if self.time_features < 2:
                 raise ValueError(f"time_features must be 0 or >= 2, got {self.time_features}")
+        if self.reward_features != 0:
+            check_positive_int(self, "reward_features")
+            if self.reward_features < 2:
+                raise ValueError(f"reward_features must be 0 or >= 2, got {self.reward_features}")
+        if self.decoder_basis != 0:
+            check_positive_int(self, "decoder_basis")
+            if self.decoder_basis < 2:
+                raise ValueError(f"decoder_basis must be 0 or >= 2, got {self.decoder_basis}")
+            if self.time_features:
+                raise ValueError("time_features and decoder_basis cannot both be set")
         if self.initial_knots is not None:
             check_positive_int(self, "initial_knots")
             if not 1 <= self.mutation_degree < self.initial_knots:
@@ -238,6 +262,7 @@ class RCNMPConfig(BaseConfig):
             "mutation_min",
             "elite_latent_scale",
             "mutation_adaptation_rate",
+            "crossover_mutation",
         ):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)!r}")
@@ -279,7 +304,10 @@ class RCNMPConfig(BaseConfig):
         """RC-NMP+ on the via-point task: :meth:`via_points_paper` with the RC-NMP+ changes;
         the mutation starts wider (0.2) and the 1/5th rule narrows it as the fit gets precise;
         the network models deviations from the best trajectory, which it then reproduces
-        almost exactly."""
+        almost exactly, and crossover children get a fifth of the samples' mutation noise so
+        that recombining two reproduced elites is not drowned by it (a via point's error
+        depends on the trajectory at its time only, so a child keeps each parent's points on
+        its side of the cut)."""
         preset: dict[str, Any] = dict(
             _VIA_POINTS,
             normalize_trajectories="best",
@@ -290,6 +318,7 @@ class RCNMPConfig(BaseConfig):
             mutation_adaptation="one_fifth",
             mutation_sigma=0.2,
             mutation_min=0.002,
+            crossover_mutation=0.2,
             initial_noise=0.3,
             initial_knots=8,
         )
@@ -307,6 +336,11 @@ class RCNMPConfig(BaseConfig):
 
 
 _PAPER: dict[str, Any] = dict(
+    beta=0.01,
+    decoder_basis=0,
+    reward_features=0,
+    learning_rate=1e-3,
+    crossover_mutation=1.0,
     normalize_trajectories="none",
     reward_condition="value",
     train_elite_share=0.0,
@@ -425,11 +459,14 @@ class RCNMPOptimizer(BaseOptimizer):
                 c.decoder_layers,
                 c.std_floor,
                 time_features=c.time_features,
+                decoder_basis=c.decoder_basis,
+                reward_features=c.reward_features,
             )
         self.model = model.to_empty(device="cpu")
         init_weights(self.model, self.torch_rng)
         self.model.to(self.device)
-        self._adam = torch.optim.Adam(self.model.parameters(), lr=c.learning_rate)
+        # fused: one kernel for all parameters (the per-tensor loop was a fifth of a step on CPU)
+        self._adam = torch.optim.Adam(self.model.parameters(), lr=c.learning_rate, fused=True)
         self.buffer = ReplayBuffer(
             self.horizon,
             self.dim,
@@ -482,7 +519,9 @@ class RCNMPOptimizer(BaseOptimizer):
                 origins += ["crossover"] * n_cross
         out = np.concatenate(trajs)
         if c.mutation:
-            out = out + self._noise(len(out), self.current_mutation_scale())
+            sigma = np.full(len(out), self.current_mutation_scale())
+            sigma[n_sample:] *= c.crossover_mutation
+            out = out + self._noise(len(out), sigma)
             origins = [o + "+mutation" for o in origins]
         return [Proposal(t, o) for t, o in zip(out, origins, strict=True)]
 

@@ -2,7 +2,8 @@
 
 :func:`plot_dir` takes a run folder (written by :func:`rcnmp_opt.runner.optimize`) or a folder
 of runs (written by ``rcnmp-opt compare``) and writes ``learning_curve.png`` (best reward vs
-rollouts; mean with a standard-error band over seeds) and ``population.png`` (the last
+rollouts; mean with a standard-error band over seeds; for RC-NMP runs a second row with the
+conditional fidelity logged per generation) and ``population.png`` (the last
 generation's executed paths over the scene: bottles with their collision discs, start and goal,
 the two S modes in two colours; or the trajectories and the via points).
 """
@@ -16,7 +17,14 @@ from typing import Any
 
 import numpy as np
 
-from rcnmp_opt.results import RunData, best_curve, find_runs, load_run, mean_curve
+from rcnmp_opt.results import (
+    RunData,
+    best_curve,
+    fidelity_curve,
+    find_runs,
+    load_run,
+    mean_curve,
+)
 from rcnmp_opt.rollout import rollout
 
 __all__ = [
@@ -325,9 +333,12 @@ def _groups(runs: Sequence[RunData]) -> dict[str, dict[str, list[RunData]]]:
 def plot_learning_curves(runs: Sequence[RunData], path: str | os.PathLike[str]) -> Path:
     """Best reward so far vs rollouts: one panel per environment, one line per algorithm (the
     mean over seeds with a band of one standard error). A single run also shows each
-    generation's mean reward."""
+    generation's mean reward. When runs logged the conditional fidelity (RC-NMP), a second row
+    shows it below each panel: at the best reward (solid, mean over seeds) and at the median
+    reward (dotted), with the spread of the decoded samples at the best reward (dashed)."""
     groups = _groups(runs)
-    fig, axes = _figure(1, len(groups), (6.0, 4.2))
+    has_fidelity = any(fidelity_curve(r)[0].size for r in runs)
+    fig, axes = _figure(2 if has_fidelity else 1, len(groups), (6.0, 4.2))
     colors: dict[str, str] = {}
     palette = [f"C{i}" for i in range(10)]
     for ax, (env_id, algos) in zip(axes[0], groups.items(), strict=True):
@@ -372,6 +383,8 @@ def plot_learning_curves(runs: Sequence[RunData], path: str | os.PathLike[str]) 
         ax.set_ylabel("best reward so far (higher is better)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize="x-small", loc="lower right")
+        if has_fidelity:
+            _draw_fidelity(axes[1, list(groups).index(env_id)], algos, colors)
     many = any(len(m) > 1 for a in groups.values() for m in a.values())
     fig.suptitle(
         "Learning curves" + (": mean ± standard error over seeds" if many else ""),
@@ -379,6 +392,37 @@ def plot_learning_curves(runs: Sequence[RunData], path: str | os.PathLike[str]) 
     )
     fig.savefig(path)
     return Path(path)
+
+
+def _draw_fidelity(ax: Any, algos: dict[str, list[RunData]], colors: dict[str, str]) -> None:
+    """Conditional fidelity against rollouts, one colour per algorithm that logged it."""
+    drawn = False
+    for algo, members in algos.items():
+        styles = (
+            (1.0, "distance", "-", "at the best reward"),
+            (0.5, "distance", ":", "at the median reward"),
+            (1.0, "spread", "--", "spread at the best reward"),
+        )
+        for quantile, key, ls, what in styles:
+            curves = [fidelity_curve(r, quantile, key) for r in members]
+            curves = [c for c in curves if c[0].size]
+            if not curves:
+                continue
+            grid, mean, se, _ = mean_curve(curves)
+            ax.plot(grid, mean, ls, color=colors[algo], lw=1.5, label=f"{algo}: {what}")
+            if key == "distance" and quantile == 1.0 and np.isfinite(se).any():
+                ax.fill_between(grid, mean - se, mean + se, color=colors[algo], alpha=0.2, lw=0)
+            drawn = True
+    ax.set_xlim(left=0)
+    ax.set_xlabel("rollouts")
+    ax.set_ylabel("decoded vs buffer trajectories\n(trajectory units; m for bottle tasks)")
+    ax.set_title("conditional fidelity (rcnmp_opt.diagnostics)", fontsize="small")
+    ax.grid(alpha=0.3)
+    if drawn:
+        ax.set_ylim(bottom=0)
+        ax.legend(fontsize="x-small", loc="upper right")
+    else:
+        ax.text(0.5, 0.5, "not logged by these algorithms", ha="center", transform=ax.transAxes)
 
 
 def plot_populations(runs: Sequence[RunData], path: str | os.PathLike[str]) -> Path:

@@ -26,6 +26,7 @@ __all__ = [
     "RunData",
     "SummaryRow",
     "best_curve",
+    "fidelity_curve",
     "find_runs",
     "is_run_dir",
     "load_run",
@@ -126,6 +127,22 @@ def best_curve(run: RunData) -> tuple[np.ndarray, np.ndarray]:
         dtype=np.float64,
     )
     return x, y
+
+
+def fidelity_curve(
+    run: RunData, quantile: float = 1.0, key: str = "distance"
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(rollouts (G,), value (G,))`` of the logged conditional fidelity (history column
+    ``fidelity``, RC-NMP runs) at ``quantile``: ``key`` is ``"distance"``, ``"max_distance"``
+    or ``"spread"`` (trajectory units). Generations without that entry are left out; a run
+    without the column gives empty arrays."""
+    x, y = [], []
+    for row in run.history:
+        for entry in row.get("fidelity") or ():
+            if abs(entry["quantile"] - quantile) < 1e-9:
+                x.append(row["evaluations"])
+                y.append(entry[key])
+    return np.array(x, dtype=np.float64), np.array(y, dtype=np.float64)
 
 
 def mean_curve(

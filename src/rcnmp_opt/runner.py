@@ -52,6 +52,8 @@ from rcnmp_opt._evaluation import (
     candidate_seed,
 )
 from rcnmp_opt.base import BaseOptimizer, Candidate
+from rcnmp_opt.diagnostics import conditional_fidelity
+from rcnmp_opt.optimizer import RCNMPOptimizer
 
 __all__ = [
     "BEST_FILE",
@@ -92,6 +94,8 @@ HISTORY_FIELDS: dict[str, str] = {
     "first_success": "rollouts told when the first success was told (null before)",
     "failed": "rollouts of this generation that raised or gave a non-finite reward",
     "failed_ids": "candidate ids of those rollouts",
+    "fidelity": "RC-NMP only (else null): rcnmp_opt.diagnostics.conditional_fidelity after this "
+    "generation's tell, one dict per reward quantile (0.25, 0.5, 0.75, 1.0)",
 }
 """The columns of ``history.jsonl``, in order, with their meaning."""
 
@@ -289,6 +293,15 @@ def _save_population(
 
 
 # ---------------------------------------------------------------------------------- the loop
+
+
+def _fidelity(opt: Any) -> list[dict[str, Any]] | None:
+    """The conditional-fidelity row of an RC-NMP optimizer with a trained model, else None.
+    Measured with a private generator: logging it never changes the run."""
+    if not isinstance(opt, RCNMPOptimizer) or opt._trained_steps == 0:
+        return None
+    rows = conditional_fidelity(opt)
+    return [{k: v for k, v in r.items() if k not in ("generation",)} for r in rows]
 
 
 def _resolve_env(
@@ -672,6 +685,7 @@ class _Run:
             "first_success": self.first_success,
             "failed": int(failed.sum()),
             "failed_ids": [f.candidate_id for f in failures],
+            "fidelity": _fidelity(self.opt),
         }
         self.history.append(row)
         if self.out is not None:
