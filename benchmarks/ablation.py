@@ -4,29 +4,37 @@ Variants: CMA-ES (``rcnmp_opt.baselines.CMAES``, default settings), the publishe
 (``RCNMPConfig.paper()`` / ``via_points_paper()``), the default (``bottle()`` / ``via_points()``)
 and, per change, the default with that change's fields set back to the published preset's values.
 
-- BottlePassing2D, ``--seeds N`` seeds (optimizer seed and ``env.reset`` seed ``s``): successes
-  within 400 rollouts, median rollouts to the first success (the 1-based index, in the order told,
-  of the first candidate whose ``info["success"]`` holds; a run without success counts as more
-  than 400), mean best reward.
+- BottlePassing2D, ``--seeds N`` seeds (optimizer seed ``s``): successes within 400 rollouts,
+  median rollouts to the first success (the 1-based index, in the order told, of the first
+  candidate whose ``info["success"]`` holds; a run without success counts as more than 400). A
+  run stops at its first success (``--full-budget``: spends the 400 and reports the mean best
+  reward too).
 - ViaPoints, ``--tasks M`` tasks: task ``k`` is ``env.reset(seed=k)`` with ``n_points = 2 + k % 4``;
   error per point (``-best reward / n_points``) after 300 rollouts, mean and standard error.
 
-Writes ``summary.md`` and ``runs.csv`` (one row per run) under ``--out`` and prints the table.
+Writes ``summary.md``, ``summary.csv`` and ``runs.csv`` (one row per run) under ``--out`` and
+prints the table. Every finished run is appended to ``runs.jsonl`` at once, keyed by its
+variant's settings: a killed ablation rerun with the same command redoes only what is missing
+(``--fresh`` redoes everything).
 
-    .venv/bin/python benchmarks/ablation.py --seeds 50 --tasks 40          # full size
-    .venv/bin/python benchmarks/ablation.py --seeds 10 --tasks 8 --jobs 2  # smaller
+    .venv/bin/python benchmarks/ablation.py --seeds 50 --tasks 40 --jobs 2   # full size
+    .venv/bin/python benchmarks/ablation.py --seeds 10 --tasks 8 --jobs 2    # smaller
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
+import json
 import math
+import os
 import platform
+import shlex
 import statistics
+import sys
 import time
-from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -58,10 +66,16 @@ CHANGES: dict[str, tuple[str, ...]] = {
         "mutation_decay",
     ),
     "trajectory normalization": ("normalize_trajectories", "normalize_floor"),
+    "basis decoder": ("decoder_basis",),
+    "reward features": ("reward_features",),
+    "step size 3e-3 and KL weight": ("learning_rate", "beta"),
+    "quiet crossover children": ("crossover_mutation",),
 }
 
 #: options the defaults leave off, measured switched on
-OPTIONS: dict[str, dict[str, Any]] = {"time features": {"time_features": 16}}
+OPTIONS: dict[str, dict[str, Any]] = {
+    "time features instead of the basis decoder": {"time_features": 16, "decoder_basis": 0}
+}
 
 
 def _without(improved: RCNMPConfig, paper: RCNMPConfig, fields: tuple[str, ...]) -> RCNMPConfig:
@@ -93,12 +107,12 @@ def _optimizer(env: gym.Env, seed: int, config: RCNMPConfig | None) -> Any:
     return RCNMPOptimizer.from_env(env, seed=seed, config=config)
 
 
-def run_bottle(config: RCNMPConfig | None, seed: int) -> dict[str, Any]:
+def run_bottle(config: RCNMPConfig | None, seed: int, full_budget: bool = False) -> dict[str, Any]:
     env = gym.make("rcnmp/BottlePassing2D-v0")
     opt = _optimizer(env, seed, config)
     told, first, best = 0, None, -math.inf
     start = time.perf_counter()
-    while told < BOTTLE_BUDGET:
+    while told < BOTTLE_BUDGET and (full_budget or first is None):
         cands = opt.ask(min(opt.config.population_size, BOTTLE_BUDGET - told))
         rewards, info = env.unwrapped.score(np.stack([c.trajectory for c in cands]))
         opt.tell(cands, rewards.tolist())
@@ -112,7 +126,7 @@ def run_bottle(config: RCNMPConfig | None, seed: int) -> dict[str, Any]:
         "seed": seed,
         "success": first is not None,
         "first_success": first,
-        "best_reward": best,
+        "best_reward": best if full_budget else None,
         "error_per_point": None,
         "seconds": time.perf_counter() - start,
     }
@@ -144,15 +158,43 @@ def run_via(config: RCNMPConfig | None, task: int) -> dict[str, Any]:
     }
 
 
-def _job(args: tuple[str, str, RCNMPConfig | None, int]) -> dict[str, Any]:
-    variant, kind, config, seed = args
-    row = (run_bottle if kind == "bottle" else run_via)(config, seed)
-    return {"variant": variant, **row}
+Job = tuple[str, str, "RCNMPConfig | None", int, bool]
+
+
+def _job(args: Job) -> dict[str, Any]:
+    variant, kind, config, seed, full_budget = args
+    if kind == "bottle":
+        row = run_bottle(config, seed, full_budget)
+    else:
+        row = run_via(config, seed)
+    return {"variant": variant, "key": job_key(args), **row}
+
+
+def job_key(job: Job) -> str:
+    """What a run's result depends on: its task, seed, budget rule and settings (not its name)."""
+    _, kind, config, seed, full_budget = job
+    settings = "CMA-ES" if config is None else json.dumps(config.to_dict(), sort_keys=True)
+    text = f"{kind}|{seed}|{full_budget and kind == 'bottle'}|{settings}"
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def _median_first(rows: list[dict[str, Any]]) -> float:
     firsts = [r["first_success"] if r["success"] else math.inf for r in rows]
     return statistics.median(firsts) if firsts else math.nan
+
+
+DEFAULT = "RC-NMP+ (default)"
+
+
+def _paired(rows: list[dict[str, Any]], name: str) -> tuple[float | None, float | None]:
+    """Mean and standard error over tasks of (this variant's via error - the default's)."""
+    errs = {(r["variant"], r["seed"]): r["error_per_point"] for r in rows if r["task"] != "bottle"}
+    diffs = [
+        e - errs[(DEFAULT, s)] for (v, s), e in errs.items() if v == name and (DEFAULT, s) in errs
+    ]
+    if len(diffs) < 2 or name == DEFAULT:
+        return None, None
+    return float(np.mean(diffs)), float(np.std(diffs, ddof=1) / math.sqrt(len(diffs)))
 
 
 def summarize(rows: list[dict[str, Any]], names: list[str]) -> list[dict[str, Any]]:
@@ -167,12 +209,16 @@ def summarize(rows: list[dict[str, Any]], names: list[str]) -> list[dict[str, An
                 "bottle_successes": sum(bool(r["success"]) for r in b),
                 "bottle_runs": len(b),
                 "bottle_median_first": _median_first(b),
-                "bottle_mean_best": float(np.mean([r["best_reward"] for r in b])) if b else None,
+                "bottle_mean_best": float(np.mean([r["best_reward"] for r in b]))
+                if b and all(r["best_reward"] is not None for r in b)
+                else None,
                 "via_error": float(np.mean(errs)) if errs else None,
                 "via_se": float(np.std(errs, ddof=1) / math.sqrt(len(errs)))
                 if len(errs) > 1
                 else None,
                 "via_tasks": len(v),
+                "via_minus_default": _paired(rows, name)[0],
+                "via_minus_default_se": _paired(rows, name)[1],
                 "seconds_per_run": float(np.mean([r["seconds"] for r in b + v])),
             }
         )
@@ -188,8 +234,8 @@ def markdown(table: list[dict[str, Any]], command: str) -> str:
         f"{BOTTLE_BUDGET} rollouts, via points {VIA_BUDGET} rollouts.",
         "",
         "| variant | bottle successes | median rollouts to 1st success | mean best reward "
-        "| via error per point (± s.e.) | s per run |",
-        "|---|---|---|---|---|---|",
+        "| via error per point (± s.e.) | via minus default, paired (± s.e.) | s per run |",
+        "|---|---|---|---|---|---|---|",
     ]
     for t in table:
         med = t["bottle_median_first"]
@@ -197,11 +243,19 @@ def markdown(table: list[dict[str, Any]], command: str) -> str:
         via = "" if t["via_error"] is None else f"{t['via_error']:.4f}"
         if t["via_se"] is not None:
             via += f" ± {t['via_se']:.4f}"
-        best = "" if t["bottle_mean_best"] is None else f"{t['bottle_mean_best']:.3f}"
+        best = "n/a" if t["bottle_mean_best"] is None else f"{t['bottle_mean_best']:.3f}"
+        diff = ""
+        if t["via_minus_default"] is not None:
+            diff = f"{t['via_minus_default']:+.4f} ± {t['via_minus_default_se']:.4f}"
         lines.append(
             f"| {t['variant']} | {t['bottle_successes']}/{t['bottle_runs']} | {med_s} | {best} "
-            f"| {via} ({t['via_tasks']} tasks) | {t['seconds_per_run']:.1f} |"
+            f"| {via} ({t['via_tasks']} tasks) | {diff} | {t['seconds_per_run']:.1f} |"
         )
+    lines += [
+        "",
+        "Bottle runs stop at their first success (mean best reward: n/a) unless `--full-budget`.",
+        "A negative paired difference means the variant has the lower via-point error.",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -213,6 +267,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--variants", default="", help="comma-separated variant names (default: all)"
     )
+    parser.add_argument(
+        "--full-budget", action="store_true", help="bottle runs spend 400 rollouts after success"
+    )
+    parser.add_argument("--fresh", action="store_true", help="rerun every run, reusing none")
     parser.add_argument("--out", default="benchmarks/results/ablation")
     args = parser.parse_args(argv)
     all_variants = variants()
@@ -220,31 +278,62 @@ def main(argv: list[str] | None = None) -> None:
     unknown = sorted(set(names) - set(all_variants))
     if unknown:
         raise SystemExit(f"unknown variants {unknown}; known: {list(all_variants)}")
-    jobs: list[tuple[str, str, RCNMPConfig | None, int]] = []
+    jobs: list[Job] = []
     for name in names:
         b_cfg, v_cfg = all_variants[name]
-        jobs += [(name, "bottle", b_cfg, s) for s in range(args.seeds)]
-        jobs += [(name, "via", v_cfg, k) for k in range(args.tasks)]
-    mapper: Callable[..., Any]
-    if args.jobs > 1:
-        pool = ProcessPoolExecutor(args.jobs)
-        mapper = pool.map
-    else:
-        mapper = map
-    rows = list(mapper(_job, jobs))
-    table = summarize(rows, names)
+        jobs += [(name, "bottle", b_cfg, s, args.full_budget) for s in range(args.seeds)]
+        jobs += [(name, "via", v_cfg, k, False) for k in range(args.tasks)]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    log = out / "runs.jsonl"
+    if args.fresh:
+        log.unlink(missing_ok=True)
+    done: dict[str, dict[str, Any]] = {}
+    if log.exists():
+        for line in log.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:  # a line torn by a kill: that run is redone
+                continue
+            done[row["key"]] = row
+    todo = [j for j in jobs if job_key(j) not in done]
+    print(f"{len(jobs)} runs, {len(jobs) - len(todo)} already in {log}", flush=True)
+    start = time.perf_counter()
+    with open(log, "a") as f:
+
+        def record(row: dict[str, Any], i: int) -> None:
+            done[row["key"]] = row
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+            elapsed = time.perf_counter() - start
+            print(
+                f"[{i}/{len(todo)} {elapsed:6.0f} s] {row['variant']} {row['task']} "
+                f"seed {row['seed']}: {row['seconds']:.1f} s",
+                flush=True,
+            )
+
+        if args.jobs > 1:
+            with ProcessPoolExecutor(args.jobs) as pool:
+                futures = [pool.submit(_job, j) for j in todo]
+                for i, fut in enumerate(as_completed(futures), 1):
+                    record(fut.result(), i)
+        else:
+            for i, j in enumerate(todo, 1):
+                record(_job(j), i)
+    rows = [{**done[job_key(j)], "variant": j[0]} for j in jobs]
+    table = summarize(rows, names)
     with open(out / "runs.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        fields = [k for k in rows[0] if k != "key"]
+        writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
     with open(out / "summary.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(table[0]))
         writer.writeheader()
         writer.writerows(table)
-    command = "python benchmarks/ablation.py " + " ".join(
-        f"--{k} {v}" for k, v in vars(args).items() if v not in ("", None)
+    command = shlex.join(
+        ["python", "benchmarks/ablation.py", *(sys.argv[1:] if argv is None else argv)]
     )
     text = markdown(table, command)
     (out / "summary.md").write_text(text)

@@ -5,7 +5,7 @@ Importing the package registers the ``rcnmp/...`` Gymnasium environments.
 
 from __future__ import annotations
 
-from rcnmp_opt import envs as envs  # registers the environments
+import rcnmp_opt.envs as envs  # noqa: F401  (registers the environments)
 from rcnmp_opt.base import BaseOptimizer, Candidate, OptimizeResult
 from rcnmp_opt.checkpoint import CheckpointError
 from rcnmp_opt.optimizer import RCNMPConfig, RCNMPOptimizer

@@ -201,7 +201,7 @@ class BaseOptimizer(abc.ABC):
     def from_env(cls, env: Any, seed: int | None = None, **overrides: Any) -> BaseOptimizer:
         """An optimizer for ``env``: ``T``, ``d`` and bounds from its action space, the initial
         trajectory from ``info["initial_trajectory"]`` of ``env.reset(seed=seed)``."""
-        space = getattr(env, "action_space", None)
+        space: Any = getattr(env, "action_space", None)
         shape = getattr(space, "shape", None)
         if shape is None or len(shape) != 2:
             raise ValueError(
@@ -217,7 +217,7 @@ class BaseOptimizer(abc.ABC):
             raise ValueError(
                 f'info["initial_trajectory"] has shape {initial.shape[1:]}, expected {tuple(shape)}'
             )
-        bounds = (np.asarray(space.low, float), np.asarray(space.high, float))
+        bounds = (np.asarray(space.low, np.float64), np.asarray(space.high, np.float64))
         return cls(initial, seed=seed, bounds=bounds, **cls._env_overrides(env, overrides))
 
     @classmethod

@@ -1,6 +1,6 @@
 """``python -m rcnmp_opt.demo`` (``make demo``): RC-NMP on the planar bottle-passing task.
 
-Runs :class:`~rcnmp_opt.RCNMPOptimizer` with the paper's bottle settings on
+Runs :class:`~rcnmp_opt.RCNMPOptimizer` with its defaults (RC-NMP+) on
 ``rcnmp/BottlePassing2D-v0`` for 400 rollouts (seed 0), with a progress bar; prints whether it
 succeeded, the best reward and the rollouts used; and writes the run folder and its figures
 (``learning_curve.png``, ``population.png``) into ``demo_out/``. About a minute on 2 CPU cores.

@@ -559,7 +559,7 @@ class RCNMPOptimizer(BaseOptimizer):
             return self.mutation_sigma
         return self.config.mutation_scale(self.generation)
 
-    def _noise(self, n: int, sigma: float, n_knots: int | None = None) -> np.ndarray:
+    def _noise(self, n: int, sigma: float | np.ndarray, n_knots: int | None = None) -> np.ndarray:
         c = self.config
         return smooth_noise(
             self.rng,
