@@ -122,7 +122,7 @@ def plot(records: list[dict[str, Any]], table: list[dict[str, Any]], path: Path)
         label="at the median reward: mean over seeds",
     )
     ax.axhline(TARGET_CM, color="tab:red", ls="--", lw=1, label=f"target {TARGET_CM:g} cm")
-    ax.set_xlabel("generation (from each seed's first success on)")
+    ax.set_xlabel("generation (each seed counted from its first success on)")
     ax.set_ylabel("decoded vs nearest buffer trajectory (cm)")
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)

@@ -274,7 +274,10 @@ def error_curves(job_list: Sequence[Job]) -> list[tuple[np.ndarray, np.ndarray]]
 def summary_rows(
     rows: Sequence[dict[str, Any]], keys: Sequence[str], n_points: Sequence[int]
 ) -> list[dict[str, Any]]:
-    """One row per method x (``"all"`` and each number of points)."""
+    """One row per method x (``"all"`` and each number of points); ``rcnmp_lower`` counts the
+    tasks on which RC-NMP's error is lower than the method's (paired over tasks; None for
+    RC-NMP itself or when RC-NMP did not run)."""
+    rc = {(r["n_points"], r["seed"]): r["error"] for r in rows if r["key"] == "rcnmp"}
     out = []
     for key in keys:
         for n in ["all", *n_points]:
@@ -293,6 +296,13 @@ def summary_rows(
                     "error_median": float(np.median(err)),
                     "successes": sum(r["first_success"] is not None for r in sel),
                     "seconds_mean": float(np.mean([r["seconds"] for r in sel])),
+                    "rcnmp_lower": None
+                    if key == "rcnmp" or not rc
+                    else sum(
+                        rc[(r["n_points"], r["seed"])] < r["error"]
+                        for r in sel
+                        if (r["n_points"], r["seed"]) in rc
+                    ),
                 }
             )
     return out
@@ -337,16 +347,18 @@ def markdown(
         f"{platform.python_version()}; wall time {wall / 60:.1f} min ({reused} of the runs "
         f"reused from an earlier call; the runs' own time adds up to {run_seconds / 60:.1f} min).",
         "",
-        f"| method | all tasks | {head} | successes | s per run |",
-        "|---|---:|" + "---:|" * len(n_points) + "---:|---:|",
+        f"| method | all tasks | {head} | successes | RC-NMP lower on | s per run |",
+        "|---|---:|" + "---:|" * len(n_points) + "---:|---:|---:|",
     ]
     for key in keys:
         row = by[(key, "all")]
         cells = " | ".join(_cell(by.get((key, n))) for n in n_points)
+        lower = "" if row["rcnmp_lower"] is None else f"{row['rcnmp_lower']}/{row['tasks']}"
         lines.append(
             f"| {row['label']} | {_cell(row)} | {cells} | {row['successes']}/{row['tasks']} "
-            f"| {row['seconds_mean']:.1f} |"
+            f"| {lower} | {row['seconds_mean']:.1f} |"
         )
+    lines += ["", "RC-NMP lower on: tasks on which RC-NMP's error is below the method's."]
     return "\n".join(lines) + "\n"
 
 
