@@ -5,6 +5,11 @@ the replay buffer holds what a real run holds. Prints the median and spread of t
 time, the training steps per second and the final training loss (the model must still fit).
 
     .venv/bin/python benchmarks/bench_optimizer.py [--generations 12] [--seed 0]
+    .venv/bin/python benchmarks/bench_optimizer.py --set decoder_basis=0   # a changed default
+
+``--set KEY=VALUE`` (repeatable; VALUE as JSON, else a string) changes a config field, and then
+the default configuration is timed too, alternating generation by generation on the same
+machine, so the two medians and their ratio come from one run.
 
 Target (issue 2): a median of 1.0 s or less per generation on 2 CPU cores.
 """
@@ -12,6 +17,7 @@ Target (issue 2): a median of 1.0 s or less per generation on 2 CPU cores.
 from __future__ import annotations
 
 import argparse
+import json
 import platform
 import statistics
 import time
@@ -24,26 +30,49 @@ import rcnmp_opt  # noqa: F401  (registers the environments)
 from rcnmp_opt import RCNMPOptimizer
 
 
+def _value(text: str) -> object:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _generation(opt: RCNMPOptimizer, env: gym.Env) -> float:
+    start = time.perf_counter()
+    cands = opt.ask()
+    ask_done = time.perf_counter()
+    rewards, _ = env.unwrapped.score(np.stack([x.trajectory for x in cands]))
+    score_done = time.perf_counter()
+    opt.tell(cands, rewards.tolist())
+    return (ask_done - start) + (time.perf_counter() - score_done)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--generations", type=int, default=12)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = parser.parse_args()
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            parser.error(f"--set expects KEY=VALUE, got {item!r}")
+        overrides[key] = _value(value)
 
     env = gym.make("rcnmp/BottlePassing2D-v0")
-    opt = RCNMPOptimizer.from_env(env, seed=args.seed)
+    opt = RCNMPOptimizer.from_env(env, seed=args.seed, **overrides)
+    ref = RCNMPOptimizer.from_env(env, seed=args.seed) if overrides else None
     c = opt.config
-    times, fits = [], []
+    times, ref_times, fits = [], [], []
     for _ in range(args.generations):
-        start = time.perf_counter()
-        cands = opt.ask()
-        ask_done = time.perf_counter()
-        rewards, _ = env.unwrapped.score(np.stack([x.trajectory for x in cands]))
-        score_done = time.perf_counter()
-        opt.tell(cands, rewards.tolist())
-        end = time.perf_counter()
+        t = _generation(opt, env)
+        if ref is not None:
+            t_ref = _generation(ref, env)
         if opt.generation > 1:  # generation 0 trains from scratch with train_steps_first
-            times.append((ask_done - start) + (end - score_done))
+            times.append(t)
+            if ref is not None:
+                ref_times.append(t_ref)
         fits.append(dict(opt.last_loss))
     med = statistics.median(times)
     print(
@@ -53,11 +82,18 @@ def main() -> None:
     print(
         f"setting: T={opt.horizon}, d={opt.dim}, population={c.population_size}, "
         f"train_steps={c.train_steps} x batch {c.batch_size} x {c.n_targets} targets"
+        + (f", overrides {overrides}" if overrides else "")
     )
     print(
         f"generation ask+tell (training included), {len(times)} generations: "
         f"median {med:.3f} s, min {min(times):.3f} s, max {max(times):.3f} s"
     )
+    if ref_times:
+        ref_med = statistics.median(ref_times)
+        print(
+            f"defaults, alternating with it: median {ref_med:.3f} s; "
+            f"ratio {med / ref_med:.2f}x the defaults' time"
+        )
     print(f"training throughput: {c.train_steps / med:.0f} steps/s (upper bound: ask included)")
     last = fits[-1]
     print(

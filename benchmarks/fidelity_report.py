@@ -15,16 +15,26 @@ been trained on a buffer holding that success):
 Writes ``summary.md``, ``summary.csv`` and ``fidelity.png`` under ``--out`` and prints the table.
 Distances are in trajectory units (metres here; the report prints centimetres).
 
+``--variants a,b --seeds N`` first runs the named variants of ``benchmarks/ablation.py`` (their
+bottle configs) on BottlePassing2D for N seeds and 400 rollouts each through the runner, into
+``--out/runs/<variant>/seed<k>`` (finished runs are reused), and then reports each variant's
+fidelity after the first success in ``--out/variants.md``.
+
     .venv/bin/python benchmarks/fidelity_report.py
     .venv/bin/python benchmarks/fidelity_report.py --runs runs/my_compare --out /tmp/fid
+    .venv/bin/python benchmarks/fidelity_report.py --seeds 10 --jobs 2 --out \
+        benchmarks/results/fidelity/variants --variants "RC-NMP+ (default),default without \
+        basis decoder,default without reward features,default without trajectory normalization"
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import json
 import shlex
 import sys
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -131,12 +141,92 @@ def plot(records: list[dict[str, Any]], table: list[dict[str, Any]], path: Path)
     fig.savefig(path)
 
 
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "-" for c in name.lower()).strip("-")
+
+
+def _run_variant(job: tuple[str, Any, int, str]) -> None:
+    import gymnasium as gym
+
+    from rcnmp_opt import RCNMPOptimizer
+    from rcnmp_opt.runner import optimize
+
+    _, config, seed, folder = job
+    if (Path(folder) / "history.jsonl").is_file():
+        rows = (Path(folder) / "history.jsonl").read_text().splitlines()
+        if rows and json.loads(rows[-1])["evaluations"] >= 400:
+            return  # finished: reused
+    env = gym.make("rcnmp/BottlePassing2D-v0")
+    opt = RCNMPOptimizer.from_env(env, seed=seed, config=config)
+    optimize(env, opt, budget=400, seed=seed, out=folder, resume=True)
+
+
+def run_variants(names: list[str], seeds: int, jobs: int, out: Path) -> list[tuple[str, Path]]:
+    """Run the ablation's bottle configs of ``names`` for ``seeds`` seeds (reusing finished
+    runs); return (variant, runs folder) pairs."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from ablation import variants
+
+    known = variants()
+    unknown = [n for n in names if n not in known or known[n][0] is None]
+    if unknown:
+        raise SystemExit(f"unknown or non-RC-NMP variants {unknown}; known: {list(known)}")
+    work = [
+        (n, known[n][0], s, str(out / "runs" / _slug(n) / f"seed{s}"))
+        for n in names
+        for s in range(seeds)
+    ]
+    with ProcessPoolExecutor(jobs) as pool:
+        for (n, _, s, _), _ in zip(work, pool.map(_run_variant, work), strict=True):
+            print(f"{n} seed {s}: done", flush=True)
+    return [(n, out / "runs" / _slug(n)) for n in names]
+
+
+def variants_table(pairs: list[tuple[str, Path]], command: str) -> str:
+    lines = [
+        "# Conditional fidelity after the first success, per ablation variant (issue 8)",
+        "",
+        f"Command: `{command}`",
+        "",
+        "BottlePassing2D, 400 rollouts per seed; distance at the best reward, mean over the",
+        "(seed, generation) pairs from each seed's first success on.",
+        "",
+        "| variant | seeds with a success | mean distance at best (cm) | within 2 cm "
+        "| mean distance at median (cm) |",
+        "|---|---|---|---|---|",
+    ]
+    for name, root in pairs:
+        recs = collect(root)
+        n_runs = len(find_runs(root))
+        if not recs:
+            lines.append(f"| {name} | 0/{n_runs} | | | |")
+            continue
+        d = np.array([r["distance_cm"] for r in recs])
+        mids = [r["median_distance_cm"] for r in recs if r["median_distance_cm"] is not None]
+        lines.append(
+            f"| {name} | {len({r['run'] for r in recs})}/{n_runs} | {d.mean():.2f} "
+            f"| {np.mean(d <= TARGET_CM):.0%} | {np.mean(mids):.2f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--runs", default="benchmarks/results/ivc_2d/runs/rcnmp")
     p.add_argument("--out", default="benchmarks/results/fidelity")
+    p.add_argument("--variants", default="", help="ablation variants to run and compare")
+    p.add_argument("--seeds", type=int, default=10, help="seeds per variant (with --variants)")
+    p.add_argument("--jobs", type=int, default=1, help="runs in parallel (with --variants)")
     args = p.parse_args(argv)
     root, out = Path(args.runs), Path(args.out)
+    command = shlex.join(["python", "benchmarks/fidelity_report.py", *(argv or sys.argv[1:])])
+    if args.variants:
+        names = [n.strip() for n in args.variants.split(",") if n.strip()]
+        out.mkdir(parents=True, exist_ok=True)
+        text = variants_table(run_variants(names, args.seeds, args.jobs, out), command)
+        (out / "variants.md").write_text(text)
+        print(text)
+        return 0
     records = collect(root)
     if not records:
         raise SystemExit(f"no RC-NMP run with a success and a fidelity log under {root}")
@@ -150,7 +240,6 @@ def main(argv: list[str] | None = None) -> int:
     all_d = np.array([r["distance_cm"] for r in records])
     later = np.array([r["distance_cm"] for r in records if r["after_first"] > 0])
     n_runs = len({r["run"] for r in records})
-    command = shlex.join(["python", "benchmarks/fidelity_report.py", *(argv or sys.argv[1:])])
     lines = [
         "# Conditional fidelity after the first success (issue 8)",
         "",
