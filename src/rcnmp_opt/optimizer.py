@@ -207,20 +207,13 @@ class RCNMPConfig(BaseConfig):
             )
         check_positive_int(self, "replay_capacity")
         check_positive_int(self, "elite_count")
-        if self.time_features != 0:
-            check_positive_int(self, "time_features")
-            if self.time_features < 2:
-                raise ValueError(f"time_features must be 0 or >= 2, got {self.time_features}")
-        if self.reward_features != 0:
-            check_positive_int(self, "reward_features")
-            if self.reward_features < 2:
-                raise ValueError(f"reward_features must be 0 or >= 2, got {self.reward_features}")
-        if self.decoder_basis != 0:
-            check_positive_int(self, "decoder_basis")
-            if self.decoder_basis < 2:
-                raise ValueError(f"decoder_basis must be 0 or >= 2, got {self.decoder_basis}")
-            if self.time_features:
-                raise ValueError("time_features and decoder_basis cannot both be set")
+        for name in ("time_features", "reward_features", "decoder_basis"):  # counts of bumps
+            if getattr(self, name) != 0:
+                check_positive_int(self, name)
+                if getattr(self, name) < 2:
+                    raise ValueError(f"{name} must be 0 or >= 2, got {getattr(self, name)}")
+        if self.decoder_basis and self.time_features:
+            raise ValueError("time_features and decoder_basis cannot both be set")
         if self.initial_knots is not None:
             check_positive_int(self, "initial_knots")
             if not 1 <= self.mutation_degree < self.initial_knots:
