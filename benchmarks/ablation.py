@@ -203,6 +203,7 @@ def summarize(rows: list[dict[str, Any]], names: list[str]) -> list[dict[str, An
         b = [r for r in rows if r["variant"] == name and r["task"] == "bottle"]
         v = [r for r in rows if r["variant"] == name and r["task"] != "bottle"]
         errs = [r["error_per_point"] for r in v]
+        diff, diff_se = _paired(rows, name)
         table.append(
             {
                 "variant": name,
@@ -217,8 +218,8 @@ def summarize(rows: list[dict[str, Any]], names: list[str]) -> list[dict[str, An
                 if len(errs) > 1
                 else None,
                 "via_tasks": len(v),
-                "via_minus_default": _paired(rows, name)[0],
-                "via_minus_default_se": _paired(rows, name)[1],
+                "via_minus_default": diff,
+                "via_minus_default_se": diff_se,
                 "seconds_per_run": float(np.mean([r["seconds"] for r in b + v])),
             }
         )

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import shlex
 import sys
 from concurrent.futures import ProcessPoolExecutor
@@ -40,16 +39,9 @@ from typing import Any
 
 import numpy as np
 
-from rcnmp_opt.results import find_runs, load_run
+from rcnmp_opt.results import fidelity_entry, find_runs, load_run
 
 TARGET_CM = 2.0
-
-
-def _entry(row: dict[str, Any], quantile: float) -> dict[str, Any] | None:
-    for e in row.get("fidelity") or ():
-        if abs(e["quantile"] - quantile) < 1e-9:
-            return e
-    return None
 
 
 def collect(root: Path) -> list[dict[str, Any]]:
@@ -62,7 +54,7 @@ def collect(root: Path) -> list[dict[str, Any]]:
             continue
         g0 = first["generation"]
         for row in run.history:
-            best, mid = _entry(row, 1.0), _entry(row, 0.5)
+            best, mid = fidelity_entry(row, 1.0), fidelity_entry(row, 0.5)
             if row["generation"] < g0 or best is None:
                 continue
             records.append(
@@ -152,13 +144,9 @@ def _run_variant(job: tuple[str, Any, int, str]) -> None:
     from rcnmp_opt.runner import optimize
 
     _, config, seed, folder = job
-    if (Path(folder) / "history.jsonl").is_file():
-        rows = (Path(folder) / "history.jsonl").read_text().splitlines()
-        if rows and json.loads(rows[-1])["evaluations"] >= 400:
-            return  # finished: reused
     env = gym.make("rcnmp/BottlePassing2D-v0")
     opt = RCNMPOptimizer.from_env(env, seed=seed, config=config)
-    optimize(env, opt, budget=400, seed=seed, out=folder, resume=True)
+    optimize(env, opt, budget=400, seed=seed, out=folder, resume=True)  # a finished run: reused
 
 
 def run_variants(names: list[str], seeds: int, jobs: int, out: Path) -> list[tuple[str, Path]]:

@@ -27,6 +27,7 @@ __all__ = [
     "SummaryRow",
     "best_curve",
     "fidelity_curve",
+    "fidelity_entry",
     "find_runs",
     "is_run_dir",
     "load_run",
@@ -129,6 +130,15 @@ def best_curve(run: RunData) -> tuple[np.ndarray, np.ndarray]:
     return x, y
 
 
+def fidelity_entry(row: dict[str, Any], quantile: float) -> dict[str, Any] | None:
+    """The ``fidelity`` entry of a history row at ``quantile``, or None (no entry, or a row of
+    an algorithm that does not log it)."""
+    for entry in row.get("fidelity") or ():
+        if abs(entry["quantile"] - quantile) < 1e-9:
+            return entry
+    return None
+
+
 def fidelity_curve(
     run: RunData, quantile: float = 1.0, key: str = "distance"
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -138,10 +148,10 @@ def fidelity_curve(
     without the column gives empty arrays."""
     x, y = [], []
     for row in run.history:
-        for entry in row.get("fidelity") or ():
-            if abs(entry["quantile"] - quantile) < 1e-9:
-                x.append(row["evaluations"])
-                y.append(entry[key])
+        entry = fidelity_entry(row, quantile)
+        if entry is not None:
+            x.append(row["evaluations"])
+            y.append(entry[key])
     return np.array(x, dtype=np.float64), np.array(y, dtype=np.float64)
 
 
