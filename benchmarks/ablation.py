@@ -46,6 +46,7 @@ from rcnmp_opt import RCNMPConfig, RCNMPOptimizer
 from rcnmp_opt.baselines import CMAES
 
 BOTTLE_BUDGET, VIA_BUDGET = 400, 300
+DEFAULT = "RC-NMP+ (default)"
 
 #: change name -> the config fields it consists of ("off": those fields from the paper preset)
 CHANGES: dict[str, tuple[str, ...]] = {
@@ -74,7 +75,8 @@ CHANGES: dict[str, tuple[str, ...]] = {
 
 #: options the defaults leave off, measured switched on
 OPTIONS: dict[str, dict[str, Any]] = {
-    "time features instead of the basis decoder": {"time_features": 16, "decoder_basis": 0}
+    "rank condition on via points": {"reward_condition": "rank"},
+    "time features instead of the basis decoder": {"time_features": 16, "decoder_basis": 0},
 }
 
 
@@ -99,6 +101,16 @@ def variants() -> dict[str, tuple[RCNMPConfig | None, RCNMPConfig | None]]:
     for name, on in OPTIONS.items():
         out[f"default with {name}"] = (bottle.replace(**on), via.replace(**on))
     return out
+
+
+def as_default(configs: dict[str, tuple[RCNMPConfig | None, RCNMPConfig | None]]) -> dict:
+    """Variant name -> (bottle config is the default's, via config is the default's): a change
+    the default uses on one task only leaves the other task's runs identical to the default's."""
+    base = configs[DEFAULT]
+    return {
+        name: (name != DEFAULT and b == base[0], name != DEFAULT and v == base[1])
+        for name, (b, v) in configs.items()
+    }
 
 
 def _optimizer(env: gym.Env, seed: int, config: RCNMPConfig | None) -> Any:
@@ -183,9 +195,6 @@ def _median_first(rows: list[dict[str, Any]]) -> float:
     return statistics.median(firsts) if firsts else math.nan
 
 
-DEFAULT = "RC-NMP+ (default)"
-
-
 def _paired(rows: list[dict[str, Any]], name: str) -> tuple[float | None, float | None]:
     """Mean and standard error over tasks of (this variant's via error - the default's)."""
     errs = {(r["variant"], r["seed"]): r["error_per_point"] for r in rows if r["task"] != "bottle"}
@@ -197,7 +206,9 @@ def _paired(rows: list[dict[str, Any]], name: str) -> tuple[float | None, float 
     return float(np.mean(diffs)), float(np.std(diffs, ddof=1) / math.sqrt(len(diffs)))
 
 
-def summarize(rows: list[dict[str, Any]], names: list[str]) -> list[dict[str, Any]]:
+def summarize(
+    rows: list[dict[str, Any]], names: list[str], same: dict[str, tuple[bool, bool]]
+) -> list[dict[str, Any]]:
     table = []
     for name in names:
         b = [r for r in rows if r["variant"] == name and r["task"] == "bottle"]
@@ -220,6 +231,8 @@ def summarize(rows: list[dict[str, Any]], names: list[str]) -> list[dict[str, An
                 "via_tasks": len(v),
                 "via_minus_default": diff,
                 "via_minus_default_se": diff_se,
+                "bottle_as_default": same[name][0],
+                "via_as_default": same[name][1],
                 "seconds_per_run": float(np.mean([r["seconds"] for r in b + v])),
             }
         )
@@ -248,14 +261,19 @@ def markdown(table: list[dict[str, Any]], command: str) -> str:
         diff = ""
         if t["via_minus_default"] is not None:
             diff = f"{t['via_minus_default']:+.4f} ± {t['via_minus_default_se']:.4f}"
-        lines.append(
-            f"| {t['variant']} | {t['bottle_successes']}/{t['bottle_runs']} | {med_s} | {best} "
-            f"| {via} ({t['via_tasks']} tasks) | {diff} | {t['seconds_per_run']:.1f} |"
-        )
+        bottle = f"{t['bottle_successes']}/{t['bottle_runs']} | {med_s} | {best}"
+        if t["bottle_as_default"]:
+            bottle = "as default | as default | as default"
+        via = f"{via} ({t['via_tasks']} tasks) | {diff}"
+        if t["via_as_default"]:
+            via = "as default | as default"
+        lines.append(f"| {t['variant']} | {bottle} | {via} | {t['seconds_per_run']:.1f} |")
     lines += [
         "",
         "Bottle runs stop at their first success (mean best reward: n/a) unless `--full-budget`.",
         "A negative paired difference means the variant has the lower via-point error.",
+        "as default: the default does not use this change on that task, so the variant's runs"
+        " there are the default's.",
     ]
     return "\n".join(lines) + "\n"
 
@@ -323,7 +341,7 @@ def main(argv: list[str] | None = None) -> None:
             for i, j in enumerate(todo, 1):
                 record(_job(j), i)
     rows = [{**done[job_key(j)], "variant": j[0]} for j in jobs]
-    table = summarize(rows, names)
+    table = summarize(rows, names, as_default(all_variants))
     with open(out / "runs.csv", "w", newline="") as f:
         fields = [k for k in rows[0] if k != "key"]
         writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")

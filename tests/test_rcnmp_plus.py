@@ -57,6 +57,9 @@ def test_paper_preset_is_the_design_table() -> None:
     # the improved presets differ from the published ones only in RC-NMP+ fields
     assert RCNMPConfig.via_points().latent_dim == 4
     assert RCNMPConfig().latent_sampling == "elite" == RCNMPConfig.via_points().latent_sampling
+    # rank conditioning where the ablation found it better: the bottle task, not via points
+    assert RCNMPConfig().reward_condition == "rank"
+    assert RCNMPConfig.via_points().reward_condition == "value"
 
 
 def test_new_fields_are_validated() -> None:
@@ -276,7 +279,7 @@ def test_reward_features_feed_gaussian_bumps_of_the_condition() -> None:
 
 def _reconstruction_error(**cfg) -> float:
     """Mean distance between twelve distinct smooth trajectories and what a model trained on
-    them for 600 steps decodes for each at its own rank condition and posterior mean."""
+    them for 600 steps decodes for each at its own reward condition and posterior mean."""
     rng = np.random.default_rng(3)
     t = np.linspace(0, 1, 60)
     trajs = np.stack(

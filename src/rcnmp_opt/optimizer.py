@@ -18,7 +18,7 @@ method (DESIGN section 3); the defaults (:meth:`RCNMPConfig.bottle`) and
 :meth:`RCNMPConfig.via_points` add the RC-NMP+ changes of issue 8, each a field of its own that
 ``benchmarks/ablation.py`` switches on and off:
 
-- ``reward_condition="rank"``: condition on the reward's rank in the buffer, not its value;
+- ``reward_condition="rank"`` (bottle only): condition on the reward's rank in the buffer;
 - ``train_elite_share``: a share of every training batch drawn from the buffer's elite;
 - ``latent_sampling="elite"``: latents drawn around the encoder posteriors of the elite;
 - ``mutation_adaptation="one_fifth"``: mutation noise adapted to the generation's success rate;
@@ -116,9 +116,12 @@ class RCNMPConfig(BaseConfig):
 
     reward_condition: Literal["value", "rank"] = "rank"
     """The network's reward input for each buffer entry: ``"value"``, the reward mapped affinely
-    onto [0, 1] (paper); ``"rank"``, its rank in the buffer mapped onto [0, 1] (ties share the
-    mean rank; the best is 1). Ranks keep the conditions evenly spread when one outlier (the
-    straight line's -8.1) would squash every other reward near 1."""
+    onto [0, 1] (paper; :meth:`via_points`); ``"rank"``, its rank in the buffer mapped onto
+    [0, 1] (ties share the mean rank; the best is 1). Ranks keep the conditions evenly spread
+    where one outlier would squash every other reward near 1 (on the bottle task the straight
+    line scores -8.1, a clean pass about -0.2): conditioned by value, the bottle model decodes
+    about 5 cm from the best trajectories instead of 0.6 cm. Via-point rewards have no such
+    outliers, and there rank conditioning raised the error (README, RC-NMP+ ablation)."""
     elite_count: int = 5
     """Size of the buffer's elite: the entries whose reward is at least the ``elite_count``-th
     best (ties included). Used by ``train_elite_share``, ``latent_sampling="elite"``,
@@ -294,17 +297,17 @@ class RCNMPConfig(BaseConfig):
 
     @classmethod
     def via_points(cls, **overrides: Any) -> RCNMPConfig:
-        """RC-NMP+ on the via-point task: :meth:`via_points_paper` with the RC-NMP+ changes;
-        the mutation starts wider (0.2) and the 1/5th rule narrows it as the fit gets precise;
-        the network models deviations from the best trajectory, which it then reproduces
-        almost exactly, and crossover children get a fifth of the samples' mutation noise so
-        that recombining two reproduced elites is not drowned by it (a via point's error
-        depends on the trajectory at its time only, so a child keeps each parent's points on
-        its side of the cut)."""
+        """RC-NMP+ on the via-point task: :meth:`via_points_paper` with the RC-NMP+ changes
+        except rank conditioning (it raised the error here); the mutation starts wider (0.2)
+        and the 1/5th rule narrows it as the fit gets precise; the network models deviations
+        from the best trajectory, which it then reproduces almost exactly, and crossover
+        children get a fifth of the samples' mutation noise so that recombining two
+        reproduced elites is not drowned by it (a via point's error depends on the trajectory
+        at its time only, so a child keeps each parent's points on its side of the cut)."""
         preset: dict[str, Any] = dict(
             _VIA_POINTS,
             normalize_trajectories="best",
-            reward_condition="rank",
+            reward_condition="value",
             train_elite_share=0.5,
             latent_sampling="elite",
             replay_keep_elite=5,
