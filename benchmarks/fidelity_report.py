@@ -207,7 +207,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel (with --variants)")
     args = p.parse_args(argv)
     root, out = Path(args.runs), Path(args.out)
-    command = shlex.join(["python", "benchmarks/fidelity_report.py", *(argv or sys.argv[1:])])
+    command = shlex.join(
+        ["python", "benchmarks/fidelity_report.py", *(sys.argv[1:] if argv is None else argv)]
+    )
     if args.variants:
         names = [n.strip() for n in args.variants.split(",") if n.strip()]
         out.mkdir(parents=True, exist_ok=True)

@@ -108,12 +108,14 @@ class RCNMP(nn.Module):
         super().__init__()
         if dim < 1 or latent_dim < 1:
             raise ValueError(f"dim and latent_dim must be positive, got {dim}, {latent_dim}")
-        if time_features < 0 or time_features == 1:
-            raise ValueError(f"time_features must be 0 or at least 2, got {time_features}")
-        if decoder_basis < 0 or decoder_basis == 1:
-            raise ValueError(f"decoder_basis must be 0 or at least 2, got {decoder_basis}")
-        if reward_features < 0 or reward_features == 1:
-            raise ValueError(f"reward_features must be 0 or at least 2, got {reward_features}")
+        counts = dict(
+            time_features=time_features,
+            decoder_basis=decoder_basis,
+            reward_features=reward_features,
+        )
+        for name, count in counts.items():  # numbers of bumps
+            if count < 0 or count == 1:
+                raise ValueError(f"{name} must be 0 or at least 2, got {count}")
         if decoder_basis and time_features:
             raise ValueError("time_features feed the time input, which decoder_basis removes")
         if not encoder_layers or not decoder_layers:
@@ -142,9 +144,7 @@ class RCNMP(nn.Module):
 
     def basis(self, t: torch.Tensor) -> torch.Tensor:
         """Decoder bumps of times ``t`` (...,) -> (..., decoder_basis), each row summing to 1."""
-        k = self.decoder_basis
-        centres = torch.linspace(0.0, 1.0, k, device=t.device, dtype=t.dtype)
-        phi = torch.exp(-0.5 * ((t[..., None] - centres) * (k - 1)) ** 2)
+        phi = _bumps(t[..., None], self.decoder_basis)
         return phi / phi.sum(-1, keepdim=True)
 
     def encode(
@@ -226,14 +226,18 @@ class RCNMP(nn.Module):
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
-def _with_bumps(x: torch.Tensor, n: int) -> torch.Tensor:
-    """``x`` (..., 1) and ``n`` Gaussian bumps of it (centres evenly on [0, 1], width their
-    spacing) -> (..., 1 + n); ``x`` alone when ``n`` is 0. Computed on the fly, not stored: a
-    buffer would be left uninitialized by ``to_empty``."""
-    if not n:
-        return x
+def _bumps(x: torch.Tensor, n: int) -> torch.Tensor:
+    """``n >= 2`` Gaussian bumps of ``x`` (..., 1), centres evenly on [0, 1] and width their
+    spacing -> (..., n). Computed on the fly, not stored: a buffer would be left uninitialized
+    by ``to_empty``."""
     centres = torch.linspace(0.0, 1.0, n, device=x.device, dtype=x.dtype)
-    return torch.cat([x, torch.exp(-0.5 * ((x - centres) * (n - 1)) ** 2)], dim=-1)
+    return torch.exp(-0.5 * ((x - centres) * (n - 1)) ** 2)
+
+
+def _with_bumps(x: torch.Tensor, n: int) -> torch.Tensor:
+    """``x`` (..., 1) and its ``n`` bumps (:func:`_bumps`) -> (..., 1 + n); ``x`` alone when
+    ``n`` is 0."""
+    return torch.cat([x, _bumps(x, n)], dim=-1) if n else x
 
 
 def init_weights(module: nn.Module, generator: torch.Generator) -> None:

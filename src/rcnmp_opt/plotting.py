@@ -396,13 +396,13 @@ def plot_learning_curves(runs: Sequence[RunData], path: str | os.PathLike[str]) 
 
 def _draw_fidelity(ax: Any, algos: dict[str, list[RunData]], colors: dict[str, str]) -> None:
     """Conditional fidelity against rollouts, one colour per algorithm that logged it."""
+    styles = (
+        (1.0, "distance", "-", "at the best reward"),
+        (0.5, "distance", ":", "at the median reward"),
+        (1.0, "spread", "--", "spread at the best reward"),
+    )
     drawn = False
     for algo, members in algos.items():
-        styles = (
-            (1.0, "distance", "-", "at the best reward"),
-            (0.5, "distance", ":", "at the median reward"),
-            (1.0, "spread", "--", "spread at the best reward"),
-        )
         for quantile, key, ls, what in styles:
             curves = [fidelity_curve(r, quantile, key) for r in members]
             curves = [c for c in curves if c[0].size]

@@ -301,7 +301,7 @@ def _fidelity(opt: Any) -> list[dict[str, Any]] | None:
     if not isinstance(opt, RCNMPOptimizer) or opt._trained_steps == 0:
         return None
     rows = conditional_fidelity(opt)
-    return [{k: v for k, v in r.items() if k not in ("generation",)} for r in rows]
+    return [{k: v for k, v in r.items() if k != "generation"} for r in rows]
 
 
 def _resolve_env(
