@@ -274,7 +274,7 @@ def module_state(module: nn.Module) -> dict[str, torch.Tensor]:
 
 
 def optimizer_state(optimizer: torch.optim.Optimizer) -> dict[str, Any]:
-    """A copy of ``optimizer.state_dict()`` with string keys (as :mod:`rcnmp_opt.checkpoint`
+    """A copy of ``optimizer.state_dict()`` with string keys (as :mod:`rcnmp_opt.core.checkpoint`
     requires) that later steps do not change."""
     sd = copy.deepcopy(optimizer.state_dict())
     return {

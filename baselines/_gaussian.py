@@ -1,7 +1,7 @@
 """Gaussian search over the shared RBF basis weights: the common core of REPS and DREPS.
 
 A :class:`GaussianSearch` keeps a full-covariance Gaussian ``N(mean, cov)`` over the parameter
-vector of :class:`rcnmp_opt.basis.RBFBasis` (offsets added to ``initial_trajectories[0]``),
+vector of :class:`rcnmp_opt.core.basis.RBFBasis` (offsets added to ``initial_trajectories[0]``),
 samples a generation from it, and lets a subclass turn the told rewards into normalized sample
 weights (:meth:`GaussianSearch._weights`). The new Gaussian is the weighted maximum-likelihood fit
 of the samples, with a small ridge and a floor on its principal standard deviations.
@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from rcnmp_opt.base import BaseConfig, BaseOptimizer, Evaluation, Proposal
-from rcnmp_opt.basis import RBFBasis
+from rcnmp_opt.core.basis import RBFBasis
+from rcnmp_opt.core.optimizer import BaseConfig, BaseOptimizer, Evaluation, Proposal
 
 __all__ = [
     "GaussianSearch",
@@ -122,7 +122,7 @@ class GaussianSearch(BaseOptimizer):
     base samples, pools the last ``reuse_generations`` generations and refits the Gaussian.
 
     Attributes:
-        basis: the shared :class:`~rcnmp_opt.basis.RBFBasis`.
+        basis: the shared :class:`~rcnmp_opt.core.basis.RBFBasis`.
         mean: array, shape (d * n_basis,): mean basis weights (offsets in metres).
         cov: array, shape (d * n_basis, d * n_basis): covariance of the weights (m^2).
         last_update: diagnostics of the latest update (temperature, KL of the weights, ...).

@@ -7,7 +7,7 @@ reward. Each generation:
 1. The mean trajectory ``mu`` is decoded conditioned on the start point. It is the first
    candidate (origin ``"mean"``) when ``baseline="mean"`` and more than one candidate is asked:
    its rollout gives the advantage baseline. The others (origin ``"sample"``) are
-   ``mu + smooth spline noise`` (:func:`rcnmp_opt.operators.smooth_noise`).
+   ``mu + smooth spline noise`` (:func:`rcnmp_opt.rcnmp.operators.smooth_noise`).
 2. Once told, each sample ``a_i`` gets the advantage ``A_i = (R_i - b) / std(R)``: ``b`` is the
    reward of the mean rollout (``baseline="mean"``; the latest non-failed one in the batch, else
    the batch average) or the average sample reward (``baseline="average"``); ``std`` is over the
@@ -45,10 +45,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from rcnmp_opt.base import Evaluation, Proposal
 from rcnmp_opt.baselines._cnmp_net import train_steps
 from rcnmp_opt.baselines.cnmp import CNMP, CNMPConfig, _check_float, _check_int
-from rcnmp_opt.optimizer import torch_threads
+from rcnmp_opt.core.optimizer import Evaluation, Proposal
+from rcnmp_opt.rcnmp.optimizer import torch_threads
 
 __all__ = ["ACNMP", "ACNMPConfig"]
 
@@ -85,7 +85,7 @@ class ACNMPConfig(CNMPConfig):
 class ACNMP(CNMP):
     """CNMP trained on demonstrations and adapted by reward (advantage-weighted squared error).
 
-    Args: as :class:`rcnmp_opt.base.BaseOptimizer`; settings in :class:`ACNMPConfig`.
+    Args: as :class:`rcnmp_opt.core.optimizer.BaseOptimizer`; settings in :class:`ACNMPConfig`.
 
     >>> import numpy as np
     >>> opt = ACNMP(np.zeros((50, 1)), seed=0, encoder_layers=(16,), decoder_layers=(16,),

@@ -56,9 +56,9 @@ from typing import Any, Literal
 import cma
 import numpy as np
 
-from rcnmp_opt.base import BaseConfig, BaseOptimizer, Evaluation, Proposal
-from rcnmp_opt.basis import RBFBasis
-from rcnmp_opt.checkpoint import CheckpointError
+from rcnmp_opt.core.basis import RBFBasis
+from rcnmp_opt.core.checkpoint import CheckpointError
+from rcnmp_opt.core.optimizer import BaseConfig, BaseOptimizer, Evaluation, Proposal
 
 __all__ = ["CMAES", "CMAESConfig"]
 
@@ -120,7 +120,7 @@ class CMAES(BaseOptimizer):
     population sizes and for how checkpoints restore pycma exactly.
 
     Attributes:
-        basis: the shared :class:`~rcnmp_opt.basis.RBFBasis`.
+        basis: the shared :class:`~rcnmp_opt.core.basis.RBFBasis`.
 
     >>> import numpy as np
     >>> opt = CMAES(np.zeros((50, 2)), seed=0)

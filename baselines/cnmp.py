@@ -8,7 +8,8 @@ asked (:meth:`CNMP.sample`; RC-NMP paper IV.A, Fig. 2 left).
 As an optimizer (a naive baseline, not in the original paper), each generation:
 
 1. decodes the mean trajectory conditioned on the start point of the first initial trajectory;
-2. adds smooth spline noise (:func:`rcnmp_opt.operators.smooth_noise`) to it, once per candidate;
+2. adds smooth spline noise (:func:`rcnmp_opt.rcnmp.operators.smooth_noise`) to it, once per
+   candidate;
 3. after the generation is told, adds its ``n_elite`` best (non-failed) trajectories to the
    training set, which holds the demonstrations plus the ``max_added`` best trajectories added so
    far, and retrains for ``retrain_steps`` mini-batch steps.
@@ -25,7 +26,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from rcnmp_opt.base import BaseConfig, BaseOptimizer, Evaluation, Proposal
 from rcnmp_opt.baselines._cnmp_net import (
     build_cnmp,
     load_optimizer_state,
@@ -33,8 +33,9 @@ from rcnmp_opt.baselines._cnmp_net import (
     optimizer_state,
     train_steps,
 )
-from rcnmp_opt.operators import smooth_noise
-from rcnmp_opt.optimizer import torch_threads
+from rcnmp_opt.core.optimizer import BaseConfig, BaseOptimizer, Evaluation, Proposal
+from rcnmp_opt.rcnmp.operators import smooth_noise
+from rcnmp_opt.rcnmp.optimizer import torch_threads
 
 __all__ = ["CNMP", "CNMPConfig"]
 
@@ -124,7 +125,7 @@ class CNMPConfig(BaseConfig):
 class CNMP(BaseOptimizer):
     """CNMP trained on the demonstrations; explores with smooth noise around its mean.
 
-    Args: as :class:`rcnmp_opt.base.BaseOptimizer`; settings in :class:`CNMPConfig`. The
+    Args: as :class:`rcnmp_opt.core.optimizer.BaseOptimizer`; settings in :class:`CNMPConfig`. The
     demonstrations (``initial_trajectories``, shape (n, T, d)) are its training set.
 
     Attributes:

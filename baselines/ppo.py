@@ -2,7 +2,7 @@
 
 Not in the RC-NMP paper: what a practitioner would pick instead (DESIGN 5). The action is the
 ``BasisAction`` parameter vector (:class:`rcnmp_opt.envs.BasisAction`): ``d * n_basis`` weights
-in ``[-1, 1]`` of the shared :class:`rcnmp_opt.basis.RBFBasis`, scaled by ``action_scale``
+in ``[-1, 1]`` of the shared :class:`rcnmp_opt.core.basis.RBFBasis`, scaled by ``action_scale``
 (trajectory units per unit of action) and added to the first initial trajectory. One rollout is a
 one-step episode whose observation is the task context, a constant: ``env.reset(seed)``'s
 observation when built with :meth:`PPO.from_env`, else ``config.observation`` (default: one zero,
@@ -53,13 +53,13 @@ from gymnasium import spaces
 from stable_baselines3 import PPO as SB3PPO
 from stable_baselines3.common.logger import Logger
 
-from rcnmp_opt.base import BaseConfig, BaseOptimizer, Evaluation, Proposal
 from rcnmp_opt.baselines._cnmp_net import (
     load_optimizer_state,
     module_state,
     optimizer_state,
 )
-from rcnmp_opt.basis import RBFBasis
+from rcnmp_opt.core.basis import RBFBasis
+from rcnmp_opt.core.optimizer import BaseConfig, BaseOptimizer, Evaluation, Proposal
 
 __all__ = ["PPO", "PPOConfig"]
 
@@ -166,10 +166,10 @@ class _ContextEnv(gym.Env):
 class PPO(BaseOptimizer):
     """Stable-Baselines3 PPO over RBF weights, driven by ask/tell (one rollout = one episode).
 
-    Args: as :class:`rcnmp_opt.base.BaseOptimizer`; settings in :class:`PPOConfig`.
+    Args: as :class:`rcnmp_opt.core.optimizer.BaseOptimizer`; settings in :class:`PPOConfig`.
 
     Attributes:
-        basis: the :class:`~rcnmp_opt.basis.RBFBasis`; candidates' ``params`` are the weights
+        basis: the :class:`~rcnmp_opt.core.basis.RBFBasis`; candidates' ``params`` are the weights
             actually applied, shape (d * n_basis,), in trajectory units.
         model: the ``stable_baselines3.PPO`` instance.
 

@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 
 import rcnmp_opt  # noqa: F401  (registers the environments)
-from rcnmp_opt.operators import smooth_noise
+from rcnmp_opt.rcnmp.operators import smooth_noise
 
 
 def _best_of(fn, repeats: int) -> float:

@@ -38,10 +38,10 @@ import numpy as np
 
 import rcnmp_opt  # noqa: F401  (registers the environments)
 from rcnmp_opt import RCNMPOptimizer
-from rcnmp_opt._evaluation import EnvSpec, Evaluator, Outcome, _worker_init
-from rcnmp_opt.base import Candidate
-from rcnmp_opt.rollout import rollout
-from rcnmp_opt.runner import optimize
+from rcnmp_opt.core.optimizer import Candidate
+from rcnmp_opt.core.rollout import rollout
+from rcnmp_opt.running.evaluation import EnvSpec, Evaluator, Outcome, _worker_init
+from rcnmp_opt.running.runner import optimize
 
 UR10 = "rcnmp/BottlePassingUR10-v0"
 BOTTLE2D = "rcnmp/BottlePassing2D-v0"
@@ -137,7 +137,7 @@ def bench_ur10(budget: int, repeats: int, use_ray: bool) -> None:
     if use_ray:
         import ray
 
-        from rcnmp_opt.ray_backend import RayEvaluator
+        from rcnmp_opt.running.ray_backend import RayEvaluator
 
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
         ev = RayEvaluator(num_actors=2)

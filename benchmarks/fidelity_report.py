@@ -1,8 +1,8 @@
 """Conditional fidelity of RC-NMP runs after their first success (issue 8), per generation.
 
-Reads the ``fidelity`` column that :func:`rcnmp_opt.runner.optimize` logs for RC-NMP runs (one
-entry per reward quantile, measured by :func:`rcnmp_opt.diagnostics.conditional_fidelity` after
-each generation's tell) from every run folder under ``--runs`` (default: the IV.C runs of the
+Reads the ``fidelity`` column that :func:`rcnmp_opt.running.runner.optimize` logs for RC-NMP runs
+(one entry per reward quantile, measured by :func:`rcnmp_opt.rcnmp.diagnostics.conditional_fidelity`
+after each generation's tell) from every run folder under ``--runs`` (default: the IV.C runs of the
 default configuration on BottlePassing2D, 50 seeds x 400 rollouts) and reports, for the
 generations from the one whose rollouts held the run's first success on (the model measured has
 been trained on a buffer holding that success):
@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from rcnmp_opt.results import fidelity_entry, find_runs, load_run
+from rcnmp_opt.running.results import fidelity_entry, find_runs, load_run
 
 TARGET_CM = 2.0
 
@@ -141,7 +141,7 @@ def _run_variant(job: tuple[str, Any, int, str]) -> None:
     import gymnasium as gym
 
     from rcnmp_opt import RCNMPOptimizer
-    from rcnmp_opt.runner import optimize
+    from rcnmp_opt.running.runner import optimize
 
     _, config, seed, folder = job
     env = gym.make("rcnmp/BottlePassing2D-v0")
@@ -237,7 +237,8 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "Distance: mean over 20 decoded samples at the best reward of the mean pointwise",
         "distance to the nearest buffer trajectory of the top reward band",
-        "(`rcnmp_opt.diagnostics.conditional_fidelity`), measured after each generation's tell.",
+        "(`rcnmp_opt.rcnmp.diagnostics.conditional_fidelity`), measured after each "
+        "generation's tell.",
         "",
         f"- mean over every generation from the first success on: **{all_d.mean():.2f} cm** "
         f"({len(all_d)} seed-generations; largest {all_d.max():.2f} cm; "

@@ -1,10 +1,10 @@
 """Paper IV.B, via points: error per point of every method after 300 rollouts (paper Fig. 4).
 
 Tasks: ``rcnmp/ViaPoints-v0`` with ``n_points`` in 2, 3, 4, 5 and, per number of points, tasks
-``k = 0, ..., tasks - 1``: task ``k`` is ``env.reset(seed=k)`` (the runner resets every rollout
-with the run seed, so the optimizer's seed is ``k`` too). Every method runs each task through
-:func:`rcnmp_opt.runner.optimize` for the rollout budget, with the registry's defaults (RC-NMP on
-ViaPoints picks :meth:`~rcnmp_opt.RCNMPConfig.via_points`) plus the method's switches:
+``k = 0, ..., tasks - 1``: task ``k`` is ``env.reset(seed=k)`` (the runner resets every rollout with
+the run seed, so the optimizer's seed is ``k`` too). Every method runs each task through
+:func:`rcnmp_opt.running.runner.optimize` for the rollout budget, with the registry's defaults
+(RC-NMP on ViaPoints picks :meth:`~rcnmp_opt.RCNMPConfig.via_points`) plus the method's switches:
 
 - ``rcnmp``, ``rcnmp-no-crossover`` (``crossover=false``), ``rcnmp-no-mutation``
   (``mutation=false``): RC-NMP and the paper's two ablations;
@@ -152,7 +152,7 @@ def _finished(out: Path, config: dict[str, Any], budget: int, code: str | None) 
     """True: ``out`` holds this exact run, finished; False: partly done (resume it); None:
     nothing there, or a stale run (other settings, budget or code, when ``code`` is given),
     which is removed."""
-    from rcnmp_opt.results import is_run_dir, load_run
+    from rcnmp_opt.running.results import is_run_dir, load_run
 
     if not out.exists():
         return None
@@ -179,9 +179,9 @@ def run_job(job: Job) -> dict[str, Any]:
     import gymnasium as gym
 
     import rcnmp_opt  # noqa: F401  (registers the environments)
-    from rcnmp_opt.checkpoint import package_version
-    from rcnmp_opt.results import load_run
-    from rcnmp_opt.runner import optimize
+    from rcnmp_opt.core.checkpoint import package_version
+    from rcnmp_opt.running.results import load_run
+    from rcnmp_opt.running.runner import optimize
 
     env = gym.make(job.env_id, **job.env_kwargs)
     out = Path(job.out)
@@ -262,7 +262,7 @@ def _se(values: Sequence[float]) -> float:
 
 def error_curves(job_list: Sequence[Job]) -> list[tuple[np.ndarray, np.ndarray]]:
     """``(rollouts, best error per point so far)`` of each job's run."""
-    from rcnmp_opt.results import best_curve, load_run
+    from rcnmp_opt.running.results import best_curve, load_run
 
     curves = []
     for job in job_list:
@@ -391,7 +391,7 @@ def plot_band(
     ax: Any, curves: Sequence[tuple[np.ndarray, np.ndarray]], label: str, color: str, **kw: Any
 ) -> None:
     """The mean of ``curves`` with a band of one standard error (on their common grid)."""
-    from rcnmp_opt.results import mean_curve
+    from rcnmp_opt.running.results import mean_curve
 
     grid, mean, se, _ = mean_curve(curves)
     ax.plot(grid, mean, color=color, label=label, drawstyle="steps-post", **kw)

@@ -85,7 +85,7 @@ def _best_at(run: Any, rollouts: int) -> float:
 
 def summary_rows(jobs: Sequence[Job], keys: Sequence[str], window: int) -> list[dict[str, Any]]:
     """One row per method over its seeds."""
-    from rcnmp_opt.results import load_run
+    from rcnmp_opt.running.results import load_run
 
     out = []
     for key in keys:
@@ -162,7 +162,7 @@ def plot_curves(
     jobs: Sequence[Job], keys: Sequence[str], window: int, title: str, path: Path
 ) -> None:
     """Best reward so far and the share of seeds with a success, vs rollouts."""
-    from rcnmp_opt.results import best_curve, load_run
+    from rcnmp_opt.running.results import best_curve, load_run
 
     fig, axes = _figure(1, 2, (5.4, 4.2))
     ax, ax_s = axes[0]
@@ -202,8 +202,8 @@ def plot_curves(
 
 def plot_population(jobs: Sequence[Job], keys: Sequence[str], path: Path) -> None:
     """Each method's final population on its lowest seed, over the scene."""
-    from rcnmp_opt.plotting import draw_bottle_population, scene_of
-    from rcnmp_opt.results import load_run
+    from rcnmp_opt.running.plotting import draw_bottle_population, scene_of
+    from rcnmp_opt.running.results import load_run
 
     chosen = []
     for key in keys:
@@ -235,8 +235,8 @@ def plot_best_paths(jobs: Sequence[Job], keys: Sequence[str], path: Path) -> Non
     from matplotlib.patches import Circle
 
     import rcnmp_opt
-    from rcnmp_opt.plotting import pass_modes
-    from rcnmp_opt.results import load_run
+    from rcnmp_opt.running.plotting import pass_modes
+    from rcnmp_opt.running.results import load_run
 
     keys = [k for k in keys if any(j.key == k for j in jobs)]
     n_cols = min(3, len(keys))

@@ -8,7 +8,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from rcnmp_opt.basis import RBFBasis
+from rcnmp_opt.core.basis import RBFBasis
 
 __all__ = ["BasisAction"]
 

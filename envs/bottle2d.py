@@ -8,8 +8,8 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import ArrayLike
 
-from rcnmp_opt.controller import PDController
 from rcnmp_opt.envs._base import EpisodicTrajectoryEnv
+from rcnmp_opt.envs.controller import PDController
 from rcnmp_opt.envs.geometry import bottle_reward_terms, discs_hit, gap_crossings, path_length
 
 __all__ = ["BottlePassing2DEnv"]

@@ -22,8 +22,8 @@ import numpy as np
 from gymnasium.envs.mujoco.mujoco_rendering import MujocoRenderer
 from numpy.typing import ArrayLike
 
-from rcnmp_opt.controller import PDController
 from rcnmp_opt.envs.bottle2d import BottlePassing2DEnv
+from rcnmp_opt.envs.controller import PDController
 from rcnmp_opt.envs.geometry import bottle_reward_terms, gap_crossings, path_length
 
 # gymnasium-robotics prints an unrelated notice (about its Adroit environments) to stderr on

@@ -7,8 +7,8 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from rcnmp_opt.controller import PDController
 from rcnmp_opt.envs._base import EpisodicTrajectoryEnv
+from rcnmp_opt.envs.controller import PDController
 
 __all__ = ["ViaPointsEnv"]
 
@@ -26,7 +26,7 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
         dim: task-space dimension ``d``, >= 1.
         horizon: number of time points ``T``, >= 2.
         controller: None (default, as in the paper): the trajectory is scored as given; or a
-            :class:`~rcnmp_opt.controller.PDController` that executes it from its first to its
+            :class:`~rcnmp_opt.envs.controller.PDController` that executes it from its first to its
             last point, and the executed path is scored.
         success_threshold: an episode succeeds when the mean distance per via point is at most
             this (task units; default 0.01, one hundredth of the value range).

@@ -13,12 +13,13 @@ import numpy as np
 import pytest
 
 import rcnmp_opt.envs
-from rcnmp_opt import CheckpointError, checkpoint
+from rcnmp_opt import CheckpointError
 from rcnmp_opt.baselines import _gaussian, cmaes, dreps, reps
 from rcnmp_opt.baselines._gaussian import finite_rewards
 from rcnmp_opt.baselines.cmaes import CMAES
 from rcnmp_opt.baselines.dreps import DREPS, dreps_weights
 from rcnmp_opt.baselines.reps import REPS, _reps_dual, _standardize, kl_to_uniform, reps_weights
+from rcnmp_opt.core import checkpoint
 
 ALGORITHMS = [REPS, DREPS, CMAES]
 TARGET = 0.3  # the smooth objective's optimum: every coordinate of the path offset by 0.3 m

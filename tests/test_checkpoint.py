@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from rcnmp_opt import CheckpointError, RCNMPOptimizer, checkpoint
+from rcnmp_opt import CheckpointError, RCNMPOptimizer
 from rcnmp_opt.baselines import CMAES
+from rcnmp_opt.core import checkpoint
 
 TINY = dict(
     encoder_layers=(8,),

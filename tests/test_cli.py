@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from rcnmp_opt.cli import main, parse_seeds
-from rcnmp_opt.runner import HISTORY_FIELDS, optimize, read_history
+from rcnmp_opt.running.runner import HISTORY_FIELDS, optimize, read_history
 
 ENV = "rcnmp/BottlePassing2D-v0"
 TINY = [

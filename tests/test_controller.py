@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rcnmp_opt.basis import RBFBasis
-from rcnmp_opt.controller import PDController
+from rcnmp_opt.core.basis import RBFBasis
+from rcnmp_opt.envs.controller import PDController
 
 
 def _s_path(sign: float) -> np.ndarray:

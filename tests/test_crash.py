@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rcnmp_opt.runner import optimize, read_history
+from rcnmp_opt.running.runner import optimize, read_history
 
 ENV = "rcnmp/BottlePassing2D-v0"
 CASES = {
@@ -40,7 +40,7 @@ _STALLED_WRITE = textwrap.dedent(
     """
     import os, sys, tempfile, time
     from pathlib import Path
-    import rcnmp_opt.checkpoint as ck
+    import rcnmp_opt.core.checkpoint as ck
     real = ck.atomic_write_bytes
     def stalled(path, data):
         if Path(path).name == "checkpoint.pt" and Path(path).exists():

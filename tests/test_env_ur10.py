@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import data_equivalence
 
-from rcnmp_opt.controller import PDController
+from rcnmp_opt.envs.controller import PDController
 from rcnmp_opt.envs.geometry import min_distances
 from rcnmp_opt.envs.ur10 import UNSTABLE_REWARD, BottlePassingUR10Env
 

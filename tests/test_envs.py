@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 import rcnmp_opt
-from rcnmp_opt.controller import PDController
 from rcnmp_opt.envs import BasisAction, BottlePassing2DEnv, ViaPointsEnv
+from rcnmp_opt.envs.controller import PDController
 from rcnmp_opt.envs.geometry import (
     bottle_reward,
     discs_hit,

@@ -15,7 +15,7 @@ from hypothesis.extra import numpy as hnp
 from test_optimizer_contract import NAMES, D, T, make
 
 import rcnmp_opt  # noqa: F401  (registers the environments)
-from rcnmp_opt.base import MAX_ABS_REWARD
+from rcnmp_opt.core.optimizer import MAX_ABS_REWARD
 
 FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

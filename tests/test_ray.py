@@ -22,8 +22,8 @@ import rcnmp_opt
 from rcnmp_opt.baselines.cmaes import CMAES
 from rcnmp_opt.cli import main
 from rcnmp_opt.envs.bottle2d import BottlePassing2DEnv
-from rcnmp_opt.ray_backend import RAY_MISSING, RayEvaluator, RunJob, _run_job, require_ray
-from rcnmp_opt.runner import EvaluationError, optimize, read_history
+from rcnmp_opt.running.ray_backend import RAY_MISSING, RayEvaluator, RunJob, _run_job, require_ray
+from rcnmp_opt.running.runner import EvaluationError, optimize, read_history
 
 ENV = "rcnmp/BottlePassing2D-v0"
 HAVE_RAY = importlib.util.find_spec("ray") is not None

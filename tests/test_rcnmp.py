@@ -14,9 +14,15 @@ import torch
 import rcnmp_opt
 from rcnmp_opt import RCNMPConfig, RCNMPOptimizer
 from rcnmp_opt.baselines import CNMP
-from rcnmp_opt.model import RCNMP, init_weights, sample_batch
-from rcnmp_opt.operators import crossover_latents, draw_cuts, mutate, smooth_noise, spline_matrix
-from rcnmp_opt.replay import ReplayBuffer
+from rcnmp_opt.rcnmp.model import RCNMP, init_weights, sample_batch
+from rcnmp_opt.rcnmp.operators import (
+    crossover_latents,
+    draw_cuts,
+    mutate,
+    smooth_noise,
+    spline_matrix,
+)
+from rcnmp_opt.rcnmp.replay import ReplayBuffer
 
 TINY = dict(encoder_layers=(32, 16), decoder_layers=(32,), latent_dim=4)
 

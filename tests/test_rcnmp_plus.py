@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from rcnmp_opt import RCNMPConfig, RCNMPOptimizer
-from rcnmp_opt.diagnostics import conditional_fidelity
-from rcnmp_opt.model import RCNMP, sample_batch
-from rcnmp_opt.replay import ReplayBuffer
+from rcnmp_opt.rcnmp.diagnostics import conditional_fidelity
+from rcnmp_opt.rcnmp.model import RCNMP, sample_batch
+from rcnmp_opt.rcnmp.replay import ReplayBuffer
 
 TINY = dict(encoder_layers=(32, 16), decoder_layers=(32,), latent_dim=4)
 T = 30

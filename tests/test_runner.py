@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 import rcnmp_opt
-from rcnmp_opt import checkpoint
 from rcnmp_opt.algorithms import (
     UnknownAlgorithmError,
     UnknownSettingError,
@@ -23,9 +22,10 @@ from rcnmp_opt.algorithms import (
     parse_settings,
 )
 from rcnmp_opt.baselines.cmaes import CMAES
-from rcnmp_opt.diagnostics import conditional_fidelity
+from rcnmp_opt.core import checkpoint
 from rcnmp_opt.envs.bottle2d import BottlePassing2DEnv
-from rcnmp_opt.runner import (
+from rcnmp_opt.rcnmp.diagnostics import conditional_fidelity
+from rcnmp_opt.running.runner import (
     HISTORY_FIELDS,
     RUN_FORMAT,
     WorkerCrashError,
@@ -297,7 +297,7 @@ def test_algorithm_registry_and_settings() -> None:
 def test_rcnmp_runs_log_the_conditional_fidelity_and_plot_draws_it(tmp_path: Path) -> None:
     from matplotlib.image import imread
 
-    from rcnmp_opt.plotting import plot_dir
+    from rcnmp_opt.running.plotting import plot_dir
 
     out = tmp_path / "rcnmp"
     opt = rcnmp_opt.RCNMPOptimizer.from_env(gym.make(ENV), seed=0, **TINY_RCNMP)

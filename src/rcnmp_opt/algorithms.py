@@ -19,7 +19,7 @@ import json
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from rcnmp_opt.base import BaseConfig, BaseOptimizer
+from rcnmp_opt.core.optimizer import BaseConfig, BaseOptimizer
 
 __all__ = [
     "ALGORITHMS",
@@ -35,7 +35,7 @@ __all__ = [
 ]
 
 ALGORITHMS: dict[str, str] = {
-    "rcnmp": "rcnmp_opt.optimizer:RCNMPOptimizer",
+    "rcnmp": "rcnmp_opt.rcnmp.optimizer:RCNMPOptimizer",
     "reps": "rcnmp_opt.baselines.reps:REPS",
     "dreps": "rcnmp_opt.baselines.dreps:DREPS",
     "acnmp": "rcnmp_opt.baselines.acnmp:ACNMP",

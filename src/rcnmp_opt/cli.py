@@ -106,7 +106,7 @@ def _fmt(x: float | None) -> str:
 
 
 class ProgressBar:
-    """A :class:`rcnmp_opt.runner.Callback` drawing a tqdm bar of rollouts (to stderr).
+    """A :class:`rcnmp_opt.running.runner.Callback` drawing a tqdm bar of rollouts (to stderr).
 
     Failed rollouts are reported above the bar. ``disable=True`` shows nothing.
     """
@@ -189,7 +189,7 @@ def _connect_ray(args: argparse.Namespace) -> bool:
         if args.address is not None:
             raise UsageError("--address applies to --backend ray")
         return False
-    from rcnmp_opt import ray_backend
+    from rcnmp_opt.running import ray_backend
 
     try:
         ray_backend.require_ray()
@@ -210,7 +210,7 @@ def _shutdown_ray(started: bool) -> None:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from rcnmp_opt.algorithms import check_settings, parse_settings
-    from rcnmp_opt.runner import optimize
+    from rcnmp_opt.running.runner import optimize
 
     settings = parse_settings(args.set)
     check_settings(args.algo, settings)
@@ -237,7 +237,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         _shutdown_ray(started)
     print_summary(result, args.quiet)
     if args.plot:
-        from rcnmp_opt.plotting import plot_dir
+        from rcnmp_opt.running.plotting import plot_dir
 
         for path in plot_dir(args.out):
             if not args.quiet:
@@ -335,7 +335,7 @@ def _compare_here(
     done: Any,
 ) -> int:
     """The runs one after the other in this process; returns the failed rollouts."""
-    from rcnmp_opt.runner import optimize
+    from rcnmp_opt.running.runner import optimize
 
     failed = 0
     for env, algo, seed, run_dir in jobs:
@@ -370,7 +370,7 @@ def _compare_on_ray(
     done: Any,
 ) -> int:
     """Every run a Ray task, their folders gathered under ``out``; returns the failed rollouts."""
-    from rcnmp_opt.ray_backend import RunJob, run_on_ray
+    from rcnmp_opt.running.ray_backend import RunJob, run_on_ray
 
     ray_jobs = [
         RunJob(
@@ -393,9 +393,9 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
     from rcnmp_opt.algorithms import ALGORITHMS, as_setting_value, check_settings
-    from rcnmp_opt.plotting import plot_dir
-    from rcnmp_opt.results import load_run, summarize, write_summary_csv, write_summary_md
-    from rcnmp_opt.runner import CHECKPOINT_FILE, HISTORY_FILE
+    from rcnmp_opt.running.plotting import plot_dir
+    from rcnmp_opt.running.results import load_run, summarize, write_summary_csv, write_summary_md
+    from rcnmp_opt.running.runner import CHECKPOINT_FILE, HISTORY_FILE
 
     cfg = load_compare_config(args.config) if args.config else {}
     algos = _str_list(args.algos if args.algos is not None else cfg.get("algos", ""), "algos")
@@ -460,7 +460,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
-    from rcnmp_opt.plotting import plot_dir
+    from rcnmp_opt.running.plotting import plot_dir
 
     if not Path(args.dir).is_dir():
         raise UsageError(f"{args.dir} is not a folder")
@@ -699,8 +699,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``rcnmp-opt``; returns the exit status."""
-    from rcnmp_opt.checkpoint import CheckpointError
-    from rcnmp_opt.runner import EvaluationError
+    from rcnmp_opt.core.checkpoint import CheckpointError
+    from rcnmp_opt.running.runner import EvaluationError
 
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -15,8 +15,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from rcnmp_opt.cli import ProgressBar, print_summary
-from rcnmp_opt.plotting import plot_dir
-from rcnmp_opt.runner import (
+from rcnmp_opt.running.plotting import plot_dir
+from rcnmp_opt.running.runner import (
     BEST_FILE,
     CHECKPOINT_FILE,
     CONFIG_FILE,

@@ -56,7 +56,7 @@ def make(env: Any, algo: str, kwargs: dict[str, Any]) -> Any:
     try:  # the reworked API: presets chosen explicitly
         return cls.from_env(env, seed=SEED, preset=preset, **kwargs)
     except TypeError:  # the code the data was recorded on: a config object
-        from rcnmp_opt.optimizer import RCNMPConfig
+        from rcnmp_opt import RCNMPConfig
 
         return cls.from_env(env, seed=SEED, config=getattr(RCNMPConfig, preset)(), **kwargs)
 

@@ -41,8 +41,11 @@ from typing import Any, Literal, NamedTuple, Protocol
 import gymnasium as gym
 import numpy as np
 
-from rcnmp_opt import checkpoint
-from rcnmp_opt._evaluation import (
+from rcnmp_opt.core import checkpoint
+from rcnmp_opt.core.optimizer import BaseOptimizer, Candidate
+from rcnmp_opt.rcnmp.diagnostics import conditional_fidelity
+from rcnmp_opt.rcnmp.optimizer import RCNMPOptimizer
+from rcnmp_opt.running.evaluation import (
     EnvSpec,
     EvaluationError,
     Evaluator,
@@ -51,9 +54,6 @@ from rcnmp_opt._evaluation import (
     WorkerCrashError,
     candidate_seed,
 )
-from rcnmp_opt.base import BaseOptimizer, Candidate
-from rcnmp_opt.diagnostics import conditional_fidelity
-from rcnmp_opt.optimizer import RCNMPOptimizer
 
 __all__ = [
     "BEST_FILE",
@@ -94,8 +94,8 @@ HISTORY_FIELDS: dict[str, str] = {
     "first_success": "rollouts told when the first success was told (null before)",
     "failed": "rollouts of this generation that raised or gave a non-finite reward",
     "failed_ids": "candidate ids of those rollouts",
-    "fidelity": "RC-NMP only (else null): rcnmp_opt.diagnostics.conditional_fidelity after this "
-    "generation's tell, one dict per reward quantile (0.25, 0.5, 0.75, 1.0)",
+    "fidelity": "RC-NMP only (else null): rcnmp_opt.rcnmp.diagnostics.conditional_fidelity "
+    "after this generation's tell, one dict per reward quantile (0.25, 0.5, 0.75, 1.0)",
 }
 """The columns of ``history.jsonl``, in order, with their meaning."""
 
@@ -383,7 +383,7 @@ def optimize(
     Args:
         env: a registered id (made with ``gym.make(env, **env_kwargs)`` and closed at the end)
             or an environment object with a ``(T, d)`` action space.
-        optimizer: a :class:`~rcnmp_opt.base.BaseOptimizer`, or an algorithm name of
+        optimizer: a :class:`~rcnmp_opt.core.optimizer.BaseOptimizer`, or an algorithm name of
             :mod:`rcnmp_opt.algorithms` made with ``from_env(env, seed=seed, **settings)``.
         budget: most rollouts to spend (> 0); the last generation is cut to fit.
         seed: the run seed: the optimizer's seed (when made here) and the ``reset`` seed of the
@@ -399,7 +399,7 @@ def optimize(
             With ``backend="ray"``, the number of Ray actors (None: one per free CPU of the
             cluster). Results keep candidate order: history depends on neither N nor backend.
         backend: ``"process"`` (this process, a process pool or ``executor``), ``"ray"`` (a
-            :class:`~rcnmp_opt.ray_backend.RayEvaluator` of ``workers`` actors for this run,
+            :class:`~rcnmp_opt.running.ray_backend.RayEvaluator` of ``workers`` actors for this run,
             joining the connected Ray or starting a local one; needs the ``ray`` extra), or a
             :class:`PopulationBackend` object such as a ``RayEvaluator`` you made (reused
             across runs; you close it). ``backend="ray"`` builds each actor's environment from
@@ -422,7 +422,7 @@ def optimize(
             :class:`WorkerCrashError`; Ray actors that cannot start or build the environment).
         ImportError: ``backend="ray"`` without the ``ray`` extra.
 
-    >>> from rcnmp_opt.runner import optimize
+    >>> from rcnmp_opt.running.runner import optimize
     >>> res = optimize("rcnmp/BottlePassing2D-v0", "cmaes", budget=40, seed=0)
     >>> res.evaluations, len(res.history), sorted(res.history[0])[:3]
     (40, 2, ['best_reward', 'evaluations', 'failed'])
@@ -451,7 +451,7 @@ def optimize(
         raise ValueError(f"reset_seed must be 'run' or 'candidate', got {reset_seed!r}")
     owns_remote = backend == "ray"
     if owns_remote:  # before any file is written: ImportError without the extra
-        from rcnmp_opt.ray_backend import RayEvaluator
+        from rcnmp_opt.running.ray_backend import RayEvaluator
 
         remote = RayEvaluator(num_actors=workers)  # starts nothing until the first generation
     if settings and not isinstance(optimizer, str):

@@ -1,9 +1,9 @@
-"""Evaluating a generation of candidates for :mod:`rcnmp_opt.runner` (private).
+"""Evaluating a generation of candidates for :mod:`rcnmp_opt.running.runner` (private).
 
 In the main process (through the environment's batched ``score`` when it has one, else one
 ``reset`` + ``step`` per candidate), through a ``concurrent.futures`` executor whose workers
 build their environment once, or through a :class:`PopulationBackend` (the Ray actors of
-:mod:`rcnmp_opt.ray_backend`). A rollout that raises or gives NaN/inf comes back as a failed
+:mod:`rcnmp_opt.running.ray_backend`). A rollout that raises or gives NaN/inf comes back as a failed
 outcome, never as an exception; a worker process that dies is retried so that the candidate
 that killed it is identified.
 """
@@ -22,8 +22,8 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 import gymnasium as gym
 import numpy as np
 
-from rcnmp_opt.base import Candidate
-from rcnmp_opt.rollout import rollout
+from rcnmp_opt.core.optimizer import Candidate
+from rcnmp_opt.core.rollout import rollout
 
 __all__ = [
     "EnvSpec",
@@ -72,7 +72,8 @@ class EnvSpec:
 
 @runtime_checkable
 class PopulationBackend(Protocol):
-    """Evaluates a generation somewhere else (e.g. :class:`rcnmp_opt.ray_backend.RayEvaluator`).
+    """Evaluates a generation somewhere else (e.g. a
+    :class:`rcnmp_opt.running.ray_backend.RayEvaluator`).
 
     ``evaluate`` returns one :class:`Outcome` per candidate, in candidate order, so that the
     history does not depend on the backend; a rollout that raises or gives NaN/inf, and one whose
@@ -200,7 +201,7 @@ class Evaluator:
             if ctx.get_start_method() == "forkserver":
                 # Workers fork from a server that has imported the package once (takes effect
                 # when the server starts, the first time a pool is made).
-                ctx.set_forkserver_preload(["rcnmp_opt", "rcnmp_opt._evaluation"])
+                ctx.set_forkserver_preload(["rcnmp_opt", "rcnmp_opt.running.evaluation"])
             assert self.spec is not None
             self._owned = ProcessPoolExecutor(
                 self.workers, mp_context=ctx, initializer=_worker_init, initargs=(self.spec,)

@@ -27,7 +27,7 @@ from typing import Any, ClassVar, NamedTuple
 import numpy as np
 import torch
 
-from rcnmp_opt import checkpoint
+from rcnmp_opt.core import checkpoint
 
 __all__ = [
     "MAX_ABS_REWARD",

@@ -1,7 +1,7 @@
 """Figures of run folders: learning curves and final populations (matplotlib, Agg backend).
 
-:func:`plot_dir` takes a run folder (written by :func:`rcnmp_opt.runner.optimize`) or a folder
-of runs (written by ``rcnmp-opt compare``) and writes ``learning_curve.png`` (best reward vs
+:func:`plot_dir` takes a run folder (written by :func:`rcnmp_opt.running.runner.optimize`) or a
+folder of runs (written by ``rcnmp-opt compare``) and writes ``learning_curve.png`` (best reward vs
 rollouts; mean with a standard-error band over seeds; for RC-NMP runs a second row with the
 conditional fidelity logged per generation) and ``population.png`` (the last
 generation's executed paths over the scene: bottles with their collision discs, start and goal,
@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from rcnmp_opt.results import (
+from rcnmp_opt.core.rollout import rollout
+from rcnmp_opt.running.results import (
     RunData,
     best_curve,
     fidelity_curve,
@@ -25,7 +26,6 @@ from rcnmp_opt.results import (
     load_run,
     mean_curve,
 )
-from rcnmp_opt.rollout import rollout
 
 __all__ = [
     "LEARNING_CURVE_FILE",
@@ -416,7 +416,7 @@ def _draw_fidelity(ax: Any, algos: dict[str, list[RunData]], colors: dict[str, s
     ax.set_xlim(left=0)
     ax.set_xlabel("rollouts")
     ax.set_ylabel("decoded vs buffer trajectories\n(trajectory units; m for bottle tasks)")
-    ax.set_title("conditional fidelity (rcnmp_opt.diagnostics)", fontsize="small")
+    ax.set_title("conditional fidelity (rcnmp_opt.rcnmp.diagnostics)", fontsize="small")
     ax.grid(alpha=0.3)
     if drawn:
         ax.set_ylim(bottom=0)

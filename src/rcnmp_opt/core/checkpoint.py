@@ -36,7 +36,7 @@ __all__ = [
     "save",
 ]
 
-FORMAT = "rcnmp_opt.checkpoint/1"
+FORMAT = "rcnmp_opt.core.checkpoint/1"
 
 
 class CheckpointError(ValueError):

@@ -7,16 +7,17 @@ Two levels of parallelism, for work that outgrows one machine (DESIGN section 6)
   actors free up and their outcomes put back in candidate order, so the history is the same as
   with the process pool or in the main process. ``optimize(env, algo, backend="ray")`` makes one
   for the run; pass your own (``backend=RayEvaluator(...)``) to reuse its actors across runs.
-- :func:`run_on_ray` runs many independent runs (a ``compare`` sweep) as Ray tasks, each calling
-  :func:`rcnmp_opt.runner.optimize` into its run folder. A task that can see the folder (same
-  machine or a shared file system) writes it directly, generation by generation; one on another
-  node writes a scratch copy and ships the files back, which the driver writes into the folder.
+- - :func:`run_on_ray` runs many independent runs (a ``compare`` sweep) as Ray tasks, each calling
+  :func:`rcnmp_opt.running.runner.optimize` into its run folder. A task that can see the folder
+  (same machine or a shared file system) writes it directly, generation by generation; one on
+  another node writes a scratch copy and ships the files back, which the driver writes into the
+  folder.
 
 Ray is imported only when used; without it, :func:`require_ray` raises ``ImportError`` saying
 ``pip install 'rcnmp-opt[ray]'``. Connect to a cluster with :func:`init_ray` (``address="auto"``
 or ``"ray://host:10001"``) before, or let :class:`RayEvaluator` start a local Ray.
 
->>> from rcnmp_opt.ray_backend import RayEvaluator  # importing never needs ray
+>>> from rcnmp_opt.running.ray_backend import RayEvaluator  # importing never needs ray
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from rcnmp_opt._evaluation import EnvSpec, EvaluationError, Outcome, evaluate_one, make_env
+from rcnmp_opt.running.evaluation import EnvSpec, EvaluationError, Outcome, evaluate_one, make_env
 
 __all__ = [
     "RAY_MISSING",
@@ -106,7 +107,7 @@ class _EnvActor:
         return None
 
     def evaluate(self, trajectories: Sequence[np.ndarray], seeds: Sequence[int]) -> list[Outcome]:
-        """Rollouts one after the other (see :func:`rcnmp_opt._evaluation.evaluate_one`)."""
+        """Rollouts one after the other (see :func:`rcnmp_opt.running.evaluation.evaluate_one`)."""
         return [evaluate_one(self._env, t, s) for t, s in zip(trajectories, seeds, strict=True)]
 
 
@@ -135,8 +136,8 @@ class RayEvaluator:
 
     Example (not run here: it starts Ray)::
 
-        from rcnmp_opt.ray_backend import RayEvaluator, init_ray
-        from rcnmp_opt.runner import optimize
+        from rcnmp_opt.running.ray_backend import RayEvaluator, init_ray
+        from rcnmp_opt.running.runner import optimize
 
         init_ray("auto")                                     # or nothing: a local Ray
         with RayEvaluator(num_actors=16) as ev:              # actors reused by both runs
@@ -326,7 +327,7 @@ class RayEvaluator:
 
 @dataclass(frozen=True)
 class RunJob:
-    """One run of a sweep: the arguments of :func:`rcnmp_opt.runner.optimize`.
+    """One run of a sweep: the arguments of :func:`rcnmp_opt.running.runner.optimize`.
 
     Attributes:
         out: the run folder on the driver's machine.
@@ -358,7 +359,7 @@ def _read_files(folder: Path) -> dict[str, bytes]:
 
 
 def _write_files(folder: Path, files: Mapping[str, bytes]) -> None:
-    from rcnmp_opt.checkpoint import atomic_write_bytes
+    from rcnmp_opt.core.checkpoint import atomic_write_bytes
 
     folder.mkdir(parents=True, exist_ok=True)
     for name in sorted(files, key=lambda n: n == _CHECKPOINT):  # the checkpoint last
@@ -371,7 +372,7 @@ def _run_job(
     """The task: ``optimize`` into the run folder when this node sees it (the probe file reads
     back), else into a scratch folder whose files are returned. Returns (failed rollouts,
     files or None)."""
-    from rcnmp_opt.runner import optimize
+    from rcnmp_opt.running.runner import optimize
 
     path, token = probe
     try:
@@ -417,7 +418,9 @@ def run_on_ray(
     """
     ray = require_ray()
     if not ray.is_initialized():
-        raise EvaluationError("Ray is not connected: call rcnmp_opt.ray_backend.init_ray() first")
+        raise EvaluationError(
+            "Ray is not connected: call rcnmp_opt.running.ray_backend.init_ray() first"
+        )
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     jobs = [replace(job, out=str(Path(job.out).resolve())) for job in jobs]  # tasks' cwd differ

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from rcnmp_opt.optimizer import RCNMPOptimizer, torch_threads
+from rcnmp_opt.rcnmp.optimizer import RCNMPOptimizer, torch_threads
 
 __all__ = ["conditional_fidelity"]
 

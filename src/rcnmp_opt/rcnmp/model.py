@@ -24,8 +24,8 @@
   (paper eq. 2).
 
 Times are normalized to ``[0, 1]``; rewards are normalized by the optimizer (see
-:mod:`rcnmp_opt.optimizer`). The module is only an ``nn.Module``: sampling of training batches is
-in :func:`sample_batch`, and training is driven by the optimizer.
+:mod:`rcnmp_opt.rcnmp.optimizer`). The module is only an ``nn.Module``: sampling of training batches
+is in :func:`sample_batch`, and training is driven by the optimizer.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
-"""Reading run folders (written by :func:`rcnmp_opt.runner.optimize`) and summarizing them.
+"""Reading run folders (written by :func:`rcnmp_opt.running.runner.optimize`) and summarizing them.
 
->>> from rcnmp_opt.results import standard_error
+>>> from rcnmp_opt.running.results import standard_error
 >>> round(standard_error([1.0, 2.0, 3.0]), 4)
 0.5774
 """
@@ -19,7 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from rcnmp_opt.runner import BEST_FILE, CONFIG_FILE, HISTORY_FILE, POPULATION_FILE, read_history
+from rcnmp_opt.running.runner import (
+    BEST_FILE,
+    CONFIG_FILE,
+    HISTORY_FILE,
+    POPULATION_FILE,
+    read_history,
+)
 
 __all__ = [
     "SUMMARY_FIELDS",

@@ -1,0 +1,1 @@
+"""Running optimizers: the runner, evaluation backends, sweeps, run folders, results, plots."""
