@@ -10,21 +10,49 @@ class       reference                                  search space
 ``CMAES``   Hansen 2016, through pycma                 RBF weights (shared basis)
 ``PPO``     Schulman et al. 2017, through SB3          RBF weights (shared basis)
 ==========  =========================================  ==============================
+
+Each class is imported on first use, so ``from rcnmp_opt.baselines import CMAES`` loads neither
+torch nor stable-baselines3.
 """
 
 from __future__ import annotations
 
-from rcnmp_opt.baselines.acnmp import ACNMP
-from rcnmp_opt.baselines.acnmp import ACNMPConfig as ACNMPConfig
-from rcnmp_opt.baselines.cmaes import CMAES
-from rcnmp_opt.baselines.cmaes import CMAESConfig as CMAESConfig
-from rcnmp_opt.baselines.cnmp import CNMP
-from rcnmp_opt.baselines.cnmp import CNMPConfig as CNMPConfig
-from rcnmp_opt.baselines.dreps import DREPS
-from rcnmp_opt.baselines.dreps import DREPSConfig as DREPSConfig
-from rcnmp_opt.baselines.ppo import PPO
-from rcnmp_opt.baselines.ppo import PPOConfig as PPOConfig
-from rcnmp_opt.baselines.reps import REPS
-from rcnmp_opt.baselines.reps import REPSConfig as REPSConfig
+import importlib
+from typing import TYPE_CHECKING, Any
 
-__all__ = ["ACNMP", "CMAES", "CNMP", "DREPS", "PPO", "REPS"]
+if TYPE_CHECKING:
+    from rcnmp_opt.baselines.acnmp import ACNMP, ACNMPConfig
+    from rcnmp_opt.baselines.cmaes import CMAES, CMAESConfig
+    from rcnmp_opt.baselines.cnmp import CNMP, CNMPConfig
+    from rcnmp_opt.baselines.dreps import DREPS, DREPSConfig
+    from rcnmp_opt.baselines.ppo import PPO, PPOConfig
+    from rcnmp_opt.baselines.reps import REPS, REPSConfig
+
+__all__ = [
+    "ACNMP",
+    "CMAES",
+    "CNMP",
+    "DREPS",
+    "PPO",
+    "REPS",
+    "ACNMPConfig",
+    "CMAESConfig",
+    "CNMPConfig",
+    "DREPSConfig",
+    "PPOConfig",
+    "REPSConfig",
+]
+
+_LAZY = {name: f"rcnmp_opt.baselines.{name.removesuffix('Config').lower()}" for name in __all__}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

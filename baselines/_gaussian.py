@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import abc
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from rcnmp_opt.core.basis import RBFBasis
-from rcnmp_opt.core.optimizer import BaseConfig, BaseOptimizer, Evaluation, Proposal
+from rcnmp_opt.core.config import BaseConfig, config
+from rcnmp_opt.core.optimizer import BaseOptimizer, Evaluation, Proposal
 
 __all__ = [
     "GaussianSearch",
@@ -27,9 +27,14 @@ __all__ = [
 ]
 
 
-@dataclass(frozen=True)
+@config
 class GaussianSearchConfig(BaseConfig):
     """Settings of a Gaussian search over RBF basis weights.
+
+    The weights are offsets of the initial trajectory: the normalized basis rows sum to 1, so a
+    weight moves its stretch of trajectory by its value (metres for the bottle tasks). Samples
+    of older generations (``reuse_generations > 1``) are treated as drawn from the current
+    Gaussian, without importance weights, as is common in episodic REPS with sample reuse.
 
     >>> GaussianSearchConfig(sigma0=0.05).population_size
     50
@@ -40,18 +45,13 @@ class GaussianSearchConfig(BaseConfig):
     n_basis: int = 10
     """RBF basis functions per task-space dimension (>= 2)."""
     sigma0: float = 0.1
-    """Initial standard deviation of every basis weight, in metres (the weights are offsets: the
-    normalized basis rows sum to 1, so a weight moves its stretch of trajectory by that much)."""
+    """Initial standard deviation of every basis weight, in trajectory units (metres)."""
     reuse_generations: int = 1
-    """Generations whose samples enter an update (1: the current one only). Older samples are
-    treated as if drawn from the current Gaussian (no importance weights), as is common in
-    episodic REPS with sample reuse."""
+    """Generations whose samples enter an update (1: the current one only)."""
     cov_ridge: float = 1e-8
-    """Added to the diagonal of the weighted ML covariance (m^2) so that it stays positive
-    definite when the weights concentrate on fewer samples than parameters."""
+    """Ridge added to the weighted ML covariance's diagonal (m^2), keeping it positive definite."""
     min_std: float = 1e-4
-    """Floor on the standard deviation along every principal axis (m): eigenvalues of the new
-    covariance below ``min_std**2`` are raised to it, so exploration never collapses to zero."""
+    """Floor on the standard deviation along every principal axis (m): exploration never dies."""
 
     def __post_init__(self) -> None:
         super().__post_init__()

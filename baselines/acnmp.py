@@ -40,22 +40,21 @@ Reconstruction notes (our choices, not the original code's):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import torch
 
 from rcnmp_opt.baselines._cnmp_net import train_steps
 from rcnmp_opt.baselines.cnmp import CNMP, CNMPConfig, _check_float, _check_int
+from rcnmp_opt.core.config import config
 from rcnmp_opt.core.optimizer import Evaluation, Proposal
-from rcnmp_opt.rcnmp.optimizer import torch_threads
+from rcnmp_opt.core.threads import torch_threads
 
 __all__ = ["ACNMP", "ACNMPConfig"]
 
 _BASELINES = ("mean", "average")
 
 
-@dataclass(frozen=True)
+@config
 class ACNMPConfig(CNMPConfig):
     """Settings of :class:`ACNMP`: the CNMP settings plus the reward adaptation."""
 
@@ -64,14 +63,11 @@ class ACNMPConfig(CNMPConfig):
     adapt_steps: int = 100
     """Adaptation steps (regression toward the trust-region minimizer) per generation."""
     adapt_coef: float = 1.0
-    """Weight of the adaptation steps' regression loss (in units of ``noise_sigma^2``) relative
-    to the supervised NLL steps; 0 disables the adaptation."""
+    """Weight of the adaptation loss (units of noise_sigma^2) against the NLL; 0: no adaptation."""
     trust_region: float = 1.0
-    """Radius, in units of ``noise_sigma`` (root mean square over time), within which each
-    generation minimizes the adaptation loss ``A * (a - mu)^2``."""
+    """Radius (units of noise_sigma, RMS over time) of each generation's adaptation step."""
     baseline: str = "mean"
-    """Advantage baseline: ``"mean"`` (the reward of the noise-free mean trajectory, asked as
-    one candidate of each generation) or ``"average"`` (the generation's average reward)."""
+    """Advantage baseline: the noise-free mean's reward ("mean") or the generation's average."""
 
     def __post_init__(self) -> None:
         super().__post_init__()

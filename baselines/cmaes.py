@@ -50,7 +50,6 @@ import math
 import re
 import sys
 import types
-from dataclasses import dataclass
 from typing import Any, Literal
 
 import cma
@@ -58,12 +57,13 @@ import numpy as np
 
 from rcnmp_opt.core.basis import RBFBasis
 from rcnmp_opt.core.checkpoint import CheckpointError
-from rcnmp_opt.core.optimizer import BaseConfig, BaseOptimizer, Evaluation, Proposal
+from rcnmp_opt.core.config import BaseConfig, config
+from rcnmp_opt.core.optimizer import BaseOptimizer, Evaluation, Proposal
 
 __all__ = ["CMAES", "CMAESConfig"]
 
 
-@dataclass(frozen=True)
+@config
 class CMAESConfig(BaseConfig):
     """CMA-ES settings.
 

@@ -20,7 +20,6 @@ So the mean drifts toward the average of the demonstrations and the best traject
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -33,9 +32,10 @@ from rcnmp_opt.baselines._cnmp_net import (
     optimizer_state,
     train_steps,
 )
-from rcnmp_opt.core.optimizer import BaseConfig, BaseOptimizer, Evaluation, Proposal
+from rcnmp_opt.core.config import BaseConfig, config
+from rcnmp_opt.core.optimizer import BaseOptimizer, Evaluation, Proposal
+from rcnmp_opt.core.threads import torch_threads
 from rcnmp_opt.rcnmp.operators import smooth_noise
-from rcnmp_opt.rcnmp.optimizer import torch_threads
 
 __all__ = ["CNMP", "CNMPConfig"]
 
@@ -63,7 +63,7 @@ def _check_float(config: Any, name: str, *, positive: bool) -> None:
         raise ValueError(f"{name} must be finite and {kind}, got {value!r}")
 
 
-@dataclass(frozen=True)
+@config
 class CNMPConfig(BaseConfig):
     """Settings of :class:`CNMP` (and the network settings :class:`ACNMP` shares)."""
 
@@ -74,7 +74,7 @@ class CNMPConfig(BaseConfig):
     min_std: float = 0.01
     """Floor of the predicted standard deviation, in trajectory units (metres for the bottles)."""
     obs_max: int = 5
-    """Most observation points per training sample (DESIGN 3: 5); each sample uses 1 to this."""
+    """Most observation points per training sample (paper: 5); each sample uses 1 to this."""
     n_targets: int = 40
     """Target points per training sample."""
     batch_size: int = 32
@@ -82,9 +82,7 @@ class CNMPConfig(BaseConfig):
     learning_rate: float = 1e-3
     """Adam learning rate."""
     train_steps: int = 1000
-    """Mini-batch steps of the initial training on the demonstrations (done at the first ask).
-    1000 fit the straight line of the bottle task and the via-point task's zeros to within
-    3 mm (2000 gave no better fit, at twice the time); several demonstrations may need more."""
+    """Mini-batch steps of the initial training on the demonstrations (at the first ask)."""
     retrain_steps: int = 200
     """Supervised mini-batch steps on the training set after each generation."""
     noise_sigma: float = 0.05
@@ -98,9 +96,7 @@ class CNMPConfig(BaseConfig):
     max_added: int = 20
     """Most added trajectories kept (the best by reward); the demonstrations are always kept."""
     num_threads: int | None = 1
-    """Torch intra-op threads while training and decoding (restored afterwards); None leaves
-    torch's setting alone. The networks are small: on 2 shared cores one thread made 80
-    BottlePassing2D rollouts 4.7x faster than torch's default of two (66 s to 14 s)."""
+    """Torch intra-op threads while training and decoding (None: leave torch's setting)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()

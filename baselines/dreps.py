@@ -62,7 +62,6 @@ at that price, the reward keeps its say, and the KL bound still holds.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -78,13 +77,14 @@ from rcnmp_opt.baselines.reps import (
     _standardize,
     kl_to_uniform,
 )
+from rcnmp_opt.core.config import config
 
 __all__ = ["DREPS", "DREPSConfig", "DREPSWeights", "dreps_weights"]
 
 _KMEANS_ITERATIONS = 25
 
 
-@dataclass(frozen=True)
+@config
 class DREPSConfig(REPSConfig):
     """DREPS settings (plus those of :class:`~rcnmp_opt.baselines.reps.REPSConfig`).
 
@@ -97,8 +97,7 @@ class DREPSConfig(REPSConfig):
     bad_fraction: float = 0.2
     """Fraction of the (pooled) samples, the worst ones, that form the bad clusters."""
     repulsion_bound: float = 2.0
-    """``xi``: the new policy must stay at least this KL (nats) from every bad cluster's
-    Gaussian; with the sampling covariance that is ``sqrt(2 xi)`` standard deviations."""
+    """xi: least KL (nats) from every bad cluster's Gaussian, sqrt(2 xi) standard deviations."""
     attractor: bool = False
     """Add the cluster of the best samples holding the best one as an attractive constraint."""
     good_fraction: float = 0.2
@@ -108,8 +107,7 @@ class DREPSConfig(REPSConfig):
     attraction_bound: float = 0.5
     """``chi``: the new policy must come within this KL (nats) of the attractor's Gaussian."""
     max_multiplier: float = 1.0
-    """Cap on each constraint's multiplier ``nu`` (rewards are in standard deviations): a
-    constraint out of reach within the KL bound becomes a penalty at this price per nat."""
+    """Cap on a constraint's multiplier nu: one out of reach becomes a penalty at this price."""
 
     def __post_init__(self) -> None:
         super().__post_init__()

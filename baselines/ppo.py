@@ -43,7 +43,6 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass
 from typing import Any, cast
 
 import gymnasium as gym
@@ -59,7 +58,8 @@ from rcnmp_opt.baselines._cnmp_net import (
     optimizer_state,
 )
 from rcnmp_opt.core.basis import RBFBasis
-from rcnmp_opt.core.optimizer import BaseConfig, BaseOptimizer, Evaluation, Proposal
+from rcnmp_opt.core.config import BaseConfig, config
+from rcnmp_opt.core.optimizer import BaseOptimizer, Evaluation, Proposal
 
 __all__ = ["PPO", "PPOConfig"]
 
@@ -72,15 +72,14 @@ def _finite(value: Any) -> bool:
     return isinstance(value, (int, float, np.integer, np.floating)) and bool(math.isfinite(value))
 
 
-@dataclass(frozen=True)
+@config
 class PPOConfig(BaseConfig):
     """Settings of :class:`PPO` (names and meanings follow Stable-Baselines3's PPO)."""
 
     n_basis: int = 10
-    """RBF basis functions per task-space dimension (the shared basis of DESIGN 5)."""
+    """RBF basis functions per task-space dimension (the shared basis)."""
     action_scale: float = 0.2
-    """Trajectory units per unit of action: weights lie in ``[-action_scale, action_scale]``
-    (metres for the bottle tasks; the default of :class:`rcnmp_opt.envs.BasisAction`)."""
+    """Trajectory units per unit of action: weights lie in [-action_scale, action_scale]."""
     n_steps: int = 40
     """Rollouts (one-step episodes) per PPO update."""
     batch_size: int = 20
@@ -94,8 +93,7 @@ class PPOConfig(BaseConfig):
     ent_coef: float = 0.0
     """Entropy bonus coefficient."""
     log_std_init: float = -1.0
-    """Initial log standard deviation of the Gaussian policy, in action units (-1: about
-    ``0.37 * action_scale`` of exploration per weight)."""
+    """Initial log standard deviation of the Gaussian policy, in action units."""
     clip_range: float = 0.2
     """PPO clipping parameter of the probability ratio."""
     vf_coef: float = 0.5
@@ -105,8 +103,7 @@ class PPOConfig(BaseConfig):
     normalize_reward: bool = True
     """Standardize the rewards of each rollout before they enter the buffer."""
     observation: tuple[float, ...] | None = None
-    """The constant observation (task context) fed to the policy; None: ``(0.0,)``.
-    :meth:`PPO.from_env` sets it from ``env.reset(seed)``."""
+    """Constant observation (task context) fed to the policy; None: (0.0,); from_env sets it."""
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -12,12 +12,12 @@ written here in log-sum-exp form. The new Gaussian is the weighted maximum-likel
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import brentq, minimize
 
 from rcnmp_opt.baselines._gaussian import GaussianSearch, GaussianSearchConfig
+from rcnmp_opt.core.config import config
 
 __all__ = ["REPS", "REPSConfig", "kl_to_uniform", "reps_weights"]
 
@@ -25,7 +25,7 @@ _LOG_ETA_BOUNDS = (math.log(1e-8), math.log(1e8))
 """Bounds of log(eta) for rewards divided by their standard deviation."""
 
 
-@dataclass(frozen=True)
+@config
 class REPSConfig(GaussianSearchConfig):
     """REPS settings (plus those of :class:`GaussianSearchConfig`).
 
@@ -34,8 +34,7 @@ class REPSConfig(GaussianSearchConfig):
     """
 
     epsilon: float = 0.5
-    """Bound on KL(new sample weights || uniform) per update, in nats; larger is greedier. It
-    cannot bind above log(N) (all weight on the single best of N samples)."""
+    """Bound on KL(new sample weights || uniform) per update, in nats (at most log N binds)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -16,7 +16,7 @@ implements two hooks:
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -64,6 +64,9 @@ class EpisodicTrajectoryEnv(gym.Env[np.ndarray, np.ndarray]):
 
     # Not a ClassVar: gym.Env declares ``metadata`` an instance attribute.
     metadata: dict[str, Any] = {"render_modes": [], "render_fps": 4}  # noqa: RUF012
+    task_family: ClassVar[str | None] = None
+    """The family of tasks this environment belongs to (``"via_points"``, ``"bottle_passing"``),
+    or None: optimizers may keep settings per family (``config.family_presets``)."""
 
     def __init__(
         self,

@@ -69,6 +69,7 @@ class BottlePassing2DEnv(EpisodicTrajectoryEnv):
     """
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 4}  # noqa: RUF012
+    task_family = "bottle_passing"
 
     def __init__(
         self,

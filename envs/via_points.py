@@ -59,6 +59,8 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
         - v0: first version (paper IV.B; no controller, values in [0, 1)).
     """
 
+    task_family = "via_points"
+
     def __init__(
         self,
         n_points: int = 3,

@@ -339,8 +339,8 @@ def test_cmaes_restores_pycmas_object_graph() -> None:
 
 def _state_bytes(state: dict) -> tuple[int, int]:
     """(bytes of the arrays, characters of the JSON document) of a state as a checkpoint."""
-    document, tensors = checkpoint.encode(state)
-    return sum(t.numel() * t.element_size() for t in tensors.values()), len(document)
+    document, arrays = checkpoint.encode(state)
+    return sum(a.nbytes for a in arrays), len(document)
 
 
 def test_cmaes_state_size_does_not_grow_with_the_run() -> None:

@@ -6,6 +6,7 @@ import hashlib
 import io
 import json
 import pickle
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -102,21 +103,37 @@ def test_hand_edited_states_are_refused(tmp_path: Path, edit, match: str) -> Non
         RCNMPOptimizer.load(_rewrite(path, edit))
 
 
+def _payload(path: Path) -> tuple[bytes, bytes]:
+    header, _, payload = path.read_bytes().partition(b"\n")
+    return header, payload
+
+
+def _with_checksum(payload: bytes) -> bytes:
+    return b"RCNMPCKPT2 " + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload
+
+
+def _document(payload: bytes) -> tuple[dict, bytes]:
+    (n,) = struct.unpack("<Q", payload[:8])
+    return json.loads(payload[8 : 8 + n]), payload[8 + n :]
+
+
+def _pack(doc: dict, data: bytes) -> bytes:
+    raw = json.dumps(doc).encode()
+    return struct.pack("<Q", len(raw)) + raw + data
+
+
 def test_edits_without_a_new_checksum_are_refused(tmp_path: Path) -> None:
     path = tmp_path / "opt.pt"
     _trained(path)
-    data = path.read_bytes()
-    header, _, payload = data.partition(b"\n")
-    raw = torch.load(io.BytesIO(payload), weights_only=True)
-    doc = json.loads(raw["state"])
-    doc["best_reward"] = 1e9
-    raw["state"] = json.dumps(doc)
-    buf = io.BytesIO()
-    torch.save(raw, buf)
-    (tmp_path / "forged.pt").write_bytes(header + b"\n" + buf.getvalue())
+    header, payload = _payload(path)
+    doc, data = _document(payload)
+    state = json.loads(doc["state"])
+    state["best_reward"] = 1e9
+    doc["state"] = json.dumps(state)
+    (tmp_path / "forged.pt").write_bytes(header + b"\n" + _pack(doc, data))
     with pytest.raises(CheckpointError, match="checksum"):
         RCNMPOptimizer.load(tmp_path / "forged.pt")
-    (tmp_path / "bare.pt").write_bytes(buf.getvalue())  # a plain torch file, no header
+    (tmp_path / "bare.pt").write_bytes(payload)  # no header
     with pytest.raises(CheckpointError, match="header"):
         RCNMPOptimizer.load(tmp_path / "bare.pt")
 
@@ -129,22 +146,73 @@ class _Payload:
 def test_a_pickle_payload_never_runs(tmp_path: Path) -> None:
     marker = tmp_path / "payload_ran"
     _Payload.marker = str(marker)
-    evil = tmp_path / "evil.pt"  # a correct header: the payload reaches the unpickler
+    old = tmp_path / "old.pt"  # the torch.save format of earlier versions, with a pickle inside
     buf = io.BytesIO()
-    payload = {"format": checkpoint.FORMAT, "state": "{}", "tensors": {}, "x": _Payload()}
-    torch.save(payload, buf, pickle_protocol=2)
+    torch.save({"format": "rcnmp_opt.checkpoint/1", "x": _Payload()}, buf, pickle_protocol=2)
     digest = hashlib.sha256(buf.getvalue()).hexdigest().encode()
-    evil.write_bytes(b"RCNMPCKPT1 " + digest + b"\n" + buf.getvalue())
+    old.write_bytes(b"RCNMPCKPT1 " + digest + b"\n" + buf.getvalue())
     plain = tmp_path / "plain.pkl"
     plain.write_bytes(pickle.dumps(_Payload()))
-    with pytest.raises(CheckpointError, match="cannot be read safely"):
-        RCNMPOptimizer.load(evil)
-    for path in (evil, plain):
+    with pytest.raises(CheckpointError, match="earlier development version"):
+        RCNMPOptimizer.load(old)
+    for path in (old, plain):
         with pytest.raises(CheckpointError, match=str(path)):
             RCNMPOptimizer.load(path)
         with pytest.raises(CheckpointError):
             CMAES.load(path)
     assert not marker.exists()
+
+
+def test_an_array_larger_than_its_stored_bytes_is_refused_before_allocating(
+    tmp_path: Path,
+) -> None:
+    # One stored float64 declared as 2**40 elements (8 TiB): refused from the sizes alone.
+    state = checkpoint.encode({"a": np.zeros(1)})
+    doc = {
+        "format": checkpoint.FORMAT,
+        "state": state[0],
+        "arrays": [{"dtype": "<f8", "shape": [2**40], "offset": 0}],
+    }
+    bomb = tmp_path / "bomb.pt"
+    bomb.write_bytes(_with_checksum(_pack(doc, np.zeros(1).tobytes())))
+    with pytest.raises(CheckpointError, match="exceeds the stored data"):
+        checkpoint.load(bomb)
+    doc["arrays"] = [{"dtype": "|O", "shape": [1], "offset": 0}]  # no object arrays
+    bomb.write_bytes(_with_checksum(_pack(doc, np.zeros(1).tobytes())))
+    with pytest.raises(CheckpointError, match="not a plain number type"):
+        checkpoint.load(bomb)
+
+
+def test_the_header_is_checked_first_and_large_files_are_refused(tmp_path: Path) -> None:
+    sparse = tmp_path / "sparse.pt"  # 64 GiB of holes: never read
+    with open(sparse, "wb") as f:
+        f.truncate(64 << 30)
+    with pytest.raises(CheckpointError, match="no header"):
+        checkpoint.load(sparse)
+    path = tmp_path / "opt.pt"
+    _trained(path)
+    with pytest.raises(CheckpointError, match="more than the 1000 bytes"):
+        checkpoint.load(path, max_bytes=1000)
+    assert checkpoint.load(path)["algorithm"] == "rcnmp"
+    with pytest.raises(CheckpointError, match="not a regular file"):
+        checkpoint.load(tmp_path)
+
+
+def test_a_state_without_tensors_loads_without_torch(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    path = tmp_path / "cmaes.pt"
+    opt = CMAES(np.zeros((20, 2)), seed=0, n_basis=3)
+    cands = opt.ask()
+    opt.tell(cands, [float(i) for i in range(len(cands))])
+    opt.save(path)
+    code = (
+        "import sys; from rcnmp_opt.baselines import CMAES; "
+        f"o = CMAES.load({str(path)!r}); o.tell(o.ask(), [1.0] * 20); "
+        "assert 'torch' not in sys.modules, 'torch was imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_missing_file_and_other_algorithm(tmp_path: Path) -> None:

@@ -63,7 +63,7 @@ def test_run_writes_the_run_folder_and_a_summary(
     rows = _rows(out)
     assert len(rows) == 2 and set(rows[0]) == set(HISTORY_FIELDS) - {"wall_time"}
     config = json.loads((out / "config.json").read_text())
-    assert config["algorithm"] == "rcnmp" and config["settings"]["encoder_layers"] == [16]
+    assert config["algorithm"] == "rcnmp" and config["settings"]["model"]["encoder_layers"] == [16]
     assert _is_png(out / "learning_curve.png") and _is_png(out / "population.png")
 
     assert main([*argv, "--out", str(out), *TINY, "--resume"]) == 0  # already complete

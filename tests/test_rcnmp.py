@@ -133,12 +133,17 @@ def test_replay_keeps_last_best_and_random_and_never_loses_the_best() -> None:
 # ---------------------------------------------------------------------------------- optimizer
 def test_config_defaults_presets_and_validation() -> None:
     c = RCNMPConfig()
-    assert (c.latent_dim, c.beta, c.population_size, c.obs_max) == (16, 0.05, 40, 5)
-    assert (c.decoder_basis, c.reward_features, c.learning_rate) == (32, 16, 3e-3)
-    assert c.encoder_layers == (128, 128, 64, 32, 16)
+    assert (c.model.latent_dim, c.training.beta, c.population_size) == (16, 0.05, 40)
+    assert (c.model.decoder_basis, c.model.reward_features, c.training.learning_rate) == (
+        32,
+        16,
+        3e-3,
+    )
+    assert c.training.obs_max == 5 and c.model.encoder_layers == (128, 128, 64, 32, 16)
     assert c.mutation_scale(0) == 0.1 and c.mutation_scale(100) == 0.01
     v = RCNMPConfig.via_points()
-    assert (v.latent_dim, v.beta, v.population_size, v.mutation_degree) == (4, 1.0, 20, 3)
+    assert (v.model.latent_dim, v.training.beta, v.population_size) == (4, 1.0, 20)
+    assert v.mutation.degree == 3 == v.get("mutation_degree") == v.get("mutation.degree")
     with pytest.raises(TypeError, match="no_such_setting"):
         RCNMPConfig(no_such_setting=1)  # type: ignore[call-arg]
     with pytest.raises(TypeError, match="latent_dimension"):
@@ -237,10 +242,13 @@ def test_from_env_reads_shape_bounds_and_initial_trajectory() -> None:
     np.testing.assert_allclose(cands[0].trajectory, np.linspace([0.5, -0.4], [0.5, 0.4], 200))
     assert all(env.action_space.contains(c.trajectory) for c in cands)
     via = RCNMPOptimizer.from_env(gym.make("rcnmp/ViaPoints-v0"), seed=0)
-    assert via.config.latent_dim == 4  # the via-point preset
-    assert (
-        RCNMPOptimizer.from_env(gym.make("rcnmp/ViaPoints-v0"), latent_dim=6).config.latent_dim == 6
-    )
+    assert via.config.model.latent_dim == 4  # the preset of the env's task family
+    via6 = RCNMPOptimizer.from_env(gym.make("rcnmp/ViaPoints-v0"), latent_dim=6)
+    assert via6.config.model.latent_dim == 6 and via6.config.population_size == 20
+    explicit = RCNMPOptimizer.from_env(env, seed=0, preset="via_points")
+    assert explicit.config == RCNMPConfig.via_points()
+    with pytest.raises(ValueError, match="no preset 'wide'"):
+        RCNMPOptimizer.from_env(env, preset="wide")
 
 
 def test_halves_the_error_on_a_smooth_target_within_300_evaluations() -> None:

@@ -30,36 +30,73 @@ def _told(seed: int = 0, generations: int = 1, **cfg) -> RCNMPOptimizer:
 
 
 # ---------------------------------------------------------------------------------- presets
+def _subset(config: RCNMPConfig, **expected) -> dict:
+    flat = config.flat()
+    return {k: flat[k] for k in expected}
+
+
 def test_paper_preset_is_the_design_table() -> None:
     p = RCNMPConfig.paper()
-    assert p.normalize_trajectories == "none" and p.reward_condition == "value"
-    assert (p.latent_dim, p.beta, p.obs_max, p.population_size) == (16, 0.01, 5, 40)
-    assert p.encoder_layers == (128, 128, 64, 32, 16) and p.decoder_layers == (128, 128, 64, 32)
-    assert p.latent_sampling == "prior" and p.prior_variance_max == 10.0
-    assert (p.mutation_knots, p.mutation_degree) == (20, 5)
-    assert p.mutation_adaptation == "schedule"
+    published_bottle = dict(
+        normalize_trajectories="none",
+        reward_condition="value",
+        latent_dim=16,
+        beta=0.01,
+        obs_max=5,
+        population_size=40,
+        encoder_layers=(128, 128, 64, 32, 16),
+        decoder_layers=(128, 128, 64, 32),
+        latent_sampling="prior",
+        prior_variance_max=10.0,
+        mutation_knots=20,
+        mutation_degree=5,
+        mutation_adaptation="schedule",
+        crossover_range=(0.05, 0.75),  # [10, 150) of 200
+        replay_keep_last=10,
+        replay_keep_best=1,
+        replay_keep_random=2,
+        replay_keep_elite=0,
+        train_elite_share=0.0,
+        time_features=0,
+        decoder_basis=0,
+        reward_features=0,
+        learning_rate=1e-3,
+        crossover_mutation=1.0,
+        initial_knots=None,
+        initial_noise=None,
+    )
+    assert _subset(p, **published_bottle) == published_bottle
     assert [p.mutation_scale(g) for g in (0, 10, 100)] == pytest.approx([0.1, 0.08, 0.01])
-    assert p.crossover_range == (0.05, 0.75)  # [10, 150) of 200
-    assert (p.replay_keep_last, p.replay_keep_best, p.replay_keep_random) == (10, 1, 2)
-    assert p.replay_keep_elite == 0 and p.train_elite_share == 0.0 and p.time_features == 0
-    assert (p.decoder_basis, p.reward_features, p.learning_rate) == (0, 0, 1e-3)
-    assert p.crossover_mutation == 1.0
-    assert p.initial_knots is None and p.initial_noise is None
     v = RCNMPConfig.via_points_paper()
-    assert (v.latent_dim, v.beta, v.population_size) == (4, 1.0, 20)
-    assert v.encoder_layers == (128, 64, 32, 16, 8, 4) and v.decoder_layers == (128, 128)
-    assert v.latent_sampling == "posterior" and v.posterior_variance_add == 14.0
-    assert (v.mutation_knots, v.mutation_degree, v.mutation_scale(50)) == (20, 3, 0.08)
-    assert v.crossover_range == (0.2, 0.8)  # [40, 160) of 200
-    assert (v.replay_keep_last, v.replay_keep_random) == (15, None)
-    assert v.normalize_trajectories == "none" and v.time_features == 0
-    assert (v.decoder_basis, v.reward_features, v.crossover_mutation) == (0, 0, 1.0)
+    published_via = dict(
+        latent_dim=4,
+        beta=1.0,
+        population_size=20,
+        encoder_layers=(128, 64, 32, 16, 8, 4),
+        decoder_layers=(128, 128),
+        latent_sampling="posterior",
+        posterior_variance_add=14.0,
+        mutation_knots=20,
+        mutation_degree=3,
+        crossover_range=(0.2, 0.8),  # [40, 160) of 200
+        replay_keep_last=15,
+        replay_keep_random=None,
+        normalize_trajectories="none",
+        time_features=0,
+        decoder_basis=0,
+        reward_features=0,
+        crossover_mutation=1.0,
+    )
+    assert _subset(v, **published_via) == published_via
+    assert v.mutation_scale(50) == 0.08
     # the improved presets differ from the published ones only in RC-NMP+ fields
-    assert RCNMPConfig.via_points().latent_dim == 4
-    assert RCNMPConfig().latent_sampling == "elite" == RCNMPConfig.via_points().latent_sampling
+    assert RCNMPConfig.via_points().model.latent_dim == 4
+    assert (
+        RCNMPConfig().population.latents == "elite" == RCNMPConfig.via_points().population.latents
+    )
     # rank conditioning where the ablation found it better: the bottle task, not via points
-    assert RCNMPConfig().reward_condition == "rank"
-    assert RCNMPConfig.via_points().reward_condition == "value"
+    assert RCNMPConfig().get("reward_condition") == "rank"
+    assert RCNMPConfig.via_points().get("reward_condition") == "value"
 
 
 def test_new_fields_are_validated() -> None:
@@ -133,7 +170,7 @@ def test_elite_latents_lie_near_the_elite_posterior_means() -> None:
     opt = _told(generations=2, replay_keep_random=None, elite_latent_scale=0.1)
     elite = opt.elite_indices()
     g = torch.Generator().manual_seed(1)
-    z = opt._sample_latents(200, torch.Generator().manual_seed(2)).numpy()
+    z = opt.sample_latents(200, torch.Generator().manual_seed(2)).numpy()
     mu, _ = opt.encode_entries(np.repeat(elite, 50), g)
     means = mu.numpy()
     nearest = np.linalg.norm(z[:, None] - means[None], axis=-1).min(1)
@@ -144,17 +181,17 @@ def test_elite_latents_lie_near_the_elite_posterior_means() -> None:
 
 def test_one_fifth_rule_narrows_after_failures_and_widens_after_successes() -> None:
     opt = _told(mutation_adaptation="one_fifth", mutation_sigma=0.1, mutation_min=0.001)
-    start = opt.mutation_sigma
+    start = opt.step_size.sigma
     cands = opt.ask()
     opt.tell(cands, [-1e6] * len(cands))  # nobody beats the elite
-    assert opt.success_rate == 0.0
-    narrowed = opt.mutation_sigma
+    assert opt.step_size.success_rate == 0.0
+    narrowed = opt.step_size.sigma
     assert narrowed == pytest.approx(start * np.exp(-0.5 * 0.2 / 0.8))
     assert opt.current_mutation_scale() == narrowed
     cands = opt.ask()
     opt.tell(cands, [1e6] * len(cands))  # everybody does
-    assert opt.success_rate == 1.0
-    assert opt.mutation_sigma == pytest.approx(min(0.1, narrowed * np.exp(0.5)))
+    assert opt.step_size.success_rate == 1.0
+    assert opt.step_size.sigma == pytest.approx(min(0.1, narrowed * np.exp(0.5)))
     schedule = _told(mutation_adaptation="schedule")
     assert schedule.current_mutation_scale() == schedule.config.mutation_scale(1)
 
@@ -200,7 +237,10 @@ def test_new_state_round_trips_exactly() -> None:
     state = opt.state_dict()
     clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **state["config"])
     clone.load_state_dict(state)
-    assert clone.mutation_sigma == opt.mutation_sigma and clone.success_rate == opt.success_rate
+    assert (
+        clone.step_size.sigma == opt.step_size.sigma
+        and clone.step_size.success_rate == opt.step_size.success_rate
+    )
     a, b = opt.ask(), clone.ask()
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x.trajectory, y.trajectory)

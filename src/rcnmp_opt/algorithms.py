@@ -13,13 +13,13 @@ stable-baselines3.
 
 from __future__ import annotations
 
-import dataclasses
 import importlib
 import json
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from rcnmp_opt.core.optimizer import BaseConfig, BaseOptimizer
+from rcnmp_opt.core.config import BaseConfig
+from rcnmp_opt.core.optimizer import BaseOptimizer
 
 __all__ = [
     "ALGORITHMS",
@@ -71,7 +71,7 @@ def get_algorithm(name: str) -> type[BaseOptimizer]:
 def setting_names(name: str) -> list[str]:
     """Every setting (config field) of algorithm ``name``, sorted."""
     config_class: type[BaseConfig] = get_algorithm(name).config_class
-    return sorted(f.name for f in dataclasses.fields(config_class))
+    return sorted(config_class.setting_paths())
 
 
 def check_settings(name: str, settings: Mapping[str, Any]) -> None:

@@ -18,27 +18,24 @@ data like any other (each algorithm documents how it weighs them).
 from __future__ import annotations
 
 import abc
-import dataclasses
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
-import torch
 
 from rcnmp_opt.core import checkpoint
+from rcnmp_opt.core.config import BaseConfig
 
 __all__ = [
     "MAX_ABS_REWARD",
-    "BaseConfig",
     "BaseOptimizer",
     "Candidate",
     "Evaluation",
     "OptimizeResult",
     "Proposal",
     "as_trajectories",
-    "check_positive_int",
 ]
 
 
@@ -93,57 +90,6 @@ class OptimizeResult(NamedTuple):
     generations: int
 
 
-@dataclass(frozen=True)
-class BaseConfig:
-    """Settings every optimizer has: the stop criteria and the population size."""
-
-    population_size: int = 40
-    """Candidates per generation (``ask()`` without ``n``)."""
-    max_evaluations: int | None = None
-    """Stop once this many rollouts have been told (None: no limit)."""
-    max_generations: int | None = None
-    """Stop once this many generations have been completed (None: no limit)."""
-    target_reward: float | None = None
-    """Stop once a reward at least this high has been told (None: no target)."""
-
-    def __post_init__(self) -> None:
-        check_positive_int(self, "population_size")
-        for name in ("max_evaluations", "max_generations"):
-            if getattr(self, name) is not None:
-                check_positive_int(self, name)
-        if self.target_reward is not None and not math.isfinite(self.target_reward):
-            raise ValueError(f"target_reward must be finite, got {self.target_reward!r}")
-
-    def replace(self, **changes: Any) -> BaseConfig:
-        """A copy with ``changes``; unknown names raise ``TypeError``."""
-        return type(self).from_overrides(self, **changes)
-
-    @classmethod
-    def from_overrides(cls, base: BaseConfig | None = None, **overrides: Any) -> Any:
-        """``base`` (or the defaults) with ``overrides``; unknown names raise ``TypeError``."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(overrides) - names)
-        if unknown:
-            raise TypeError(
-                f"{cls.__name__} has no setting(s) {', '.join(map(repr, unknown))}; "
-                f"known settings: {', '.join(sorted(names))}"
-            )
-        if base is None:
-            return cls(**overrides)
-        if not isinstance(base, cls):
-            raise TypeError(f"config must be a {cls.__name__}, got {type(base).__name__}")
-        return dataclasses.replace(base, **overrides)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
-def check_positive_int(config: Any, name: str) -> None:
-    value = getattr(config, name)
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-
-
 def as_trajectories(trajectories: Any, name: str = "initial_trajectories") -> np.ndarray:
     """``(T, d)`` or ``(n, T, d)`` as a float64 array of shape ``(n, T, d)``."""
     arr = np.asarray(trajectories, dtype=np.float64)
@@ -175,17 +121,23 @@ class BaseOptimizer(abc.ABC):
         *,
         seed: int | None = None,
         config: BaseConfig | None = None,
+        preset: str | None = None,
         bounds: tuple[Any, Any] | None = None,
         **overrides: Any,
     ) -> None:
+        if preset is not None:
+            if config is not None:
+                raise ValueError("pass either config or preset, not both")
+            config = self.config_class.preset(preset)
         self.config = self.config_class.from_overrides(config, **overrides)
         self.initial_trajectories = as_trajectories(initial_trajectories)
         self.horizon, self.dim = self.initial_trajectories.shape[1:]
         self.seed = seed
         self.rng = np.random.default_rng(seed)
-        self.torch_rng = torch.Generator().manual_seed(
+        self._torch_seed = (
             int(np.random.SeedSequence(seed).generate_state(1)[0]) if seed is None else seed
         )
+        self._torch_rng: Any = None  # made on first use: optimizers without torch never import it
         self.low, self.high = self._check_bounds(bounds)
         self.generation = 0
         self.evaluations = 0
@@ -196,11 +148,26 @@ class BaseOptimizer(abc.ABC):
         self._best_reward = -math.inf
         self._best_trajectory: np.ndarray | None = None
 
+    @property
+    def torch_rng(self) -> Any:
+        """The optimizer's own ``torch.Generator`` (seeded with ``seed``)."""
+        if self._torch_rng is None:
+            import torch
+
+            self._torch_rng = torch.Generator().manual_seed(self._torch_seed)
+        return self._torch_rng
+
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_env(cls, env: Any, seed: int | None = None, **overrides: Any) -> BaseOptimizer:
+    def from_env(
+        cls, env: Any, seed: int | None = None, *, preset: str | None = None, **overrides: Any
+    ) -> BaseOptimizer:
         """An optimizer for ``env``: ``T``, ``d`` and bounds from its action space, the initial
-        trajectory from ``info["initial_trajectory"]`` of ``env.reset(seed=seed)``."""
+        trajectory from ``info["initial_trajectory"]`` of ``env.reset(seed=seed)``.
+
+        ``preset`` names a preset of the config class (``config.presets``); without one (and
+        without ``config=``), the preset the config class keeps for the environment's declared
+        ``task_family`` (``config.family_presets``) is used, if any; else the defaults."""
         space: Any = getattr(env, "action_space", None)
         shape = getattr(space, "shape", None)
         if shape is None or len(shape) != 2:
@@ -218,12 +185,10 @@ class BaseOptimizer(abc.ABC):
                 f'info["initial_trajectory"] has shape {initial.shape[1:]}, expected {tuple(shape)}'
             )
         bounds = (np.asarray(space.low, np.float64), np.asarray(space.high, np.float64))
-        return cls(initial, seed=seed, bounds=bounds, **cls._env_overrides(env, overrides))
-
-    @classmethod
-    def _env_overrides(cls, env: Any, overrides: dict[str, Any]) -> dict[str, Any]:
-        """Hook: settings a subclass derives from the environment (user overrides win)."""
-        return overrides
+        if preset is None and "config" not in overrides:
+            family = getattr(getattr(env, "unwrapped", env), "task_family", None)
+            preset = cls.config_class.family_presets.get(family) if family else None
+        return cls(initial, seed=seed, preset=preset, bounds=bounds, **overrides)
 
     def _check_bounds(self, bounds: tuple[Any, Any] | None) -> tuple[np.ndarray, np.ndarray]:
         shape = (self.horizon, self.dim)
@@ -379,7 +344,7 @@ class BaseOptimizer(abc.ABC):
             "best_reward": self._best_reward,
             "best_trajectory": self._best_trajectory,
             "rng": self.rng.bit_generator.state,
-            "torch_rng": self.torch_rng.get_state(),
+            "torch_rng": None if self._torch_rng is None else self._torch_rng.get_state(),
             "algo": self._algo_state(),
         }
 
@@ -407,7 +372,12 @@ class BaseOptimizer(abc.ABC):
         self._best_trajectory = None if best is None else np.asarray(best, np.float64)
         self.rng = np.random.default_rng()
         self.rng.bit_generator.state = state["rng"]
-        self.torch_rng.set_state(torch.as_tensor(state["torch_rng"], dtype=torch.uint8))
+        if state["torch_rng"] is not None:
+            import torch
+
+            self.torch_rng.set_state(torch.as_tensor(state["torch_rng"], dtype=torch.uint8))
+        else:
+            self._torch_rng = None
         self._load_algo_state(state["algo"])
 
     def save(self, path: str | Any) -> None:

@@ -1,301 +1,349 @@
-"""RCNMPConfig: every setting of RC-NMP, and its presets."""
+"""RCNMPConfig: every setting of RC-NMP, grouped, and its presets (as data).
+
+The groups follow one generation (``docs/method.md``): the network (:class:`ModelSettings`),
+its training (:class:`TrainingSettings`), how the population is drawn from it
+(:class:`PopulationSettings`), the mutation (:class:`MutationSettings`) and the replay buffer
+(:class:`ReplaySettings`). Every setting also has a flat name (``mutation_sigma`` is
+``mutation.sigma``), so ``RCNMPConfig(mutation_sigma=0.2)``, ``--set mutation_sigma=0.2`` and
+``RCNMPOptimizer.from_env(env, mutation_sigma=0.2)`` work.
+
+Presets (:data:`PRESETS`): ``"bottle"`` (the defaults: RC-NMP+ on the bottle-passing settings),
+``"via_points"`` (RC-NMP+ on the via-point settings), ``"paper"`` and ``"via_points_paper"``
+(the published method, paper section IV, with this package's mini-batched training). The
+RC-NMP+ changes and their ablation are described in ``docs/method.md``.
+
+>>> c = RCNMPConfig()
+>>> c.model.latent_dim, RCNMPConfig.preset("via_points").model.latent_dim
+(16, 4)
+>>> RCNMPConfig.paper().population.latents, c.population.latents
+('prior', 'elite')
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
-from rcnmp_opt.core.optimizer import BaseConfig, check_positive_int
+from rcnmp_opt.core.config import (
+    BaseConfig,
+    SettingsGroup,
+    check_choice,
+    check_fraction,
+    check_int,
+    check_number,
+    check_positive_int,
+    config,
+)
+from rcnmp_opt.rcnmp.strategies import (
+    LATENT_SAMPLERS,
+    NORMALIZATIONS,
+    REWARD_CONDITIONS,
+    STEP_SIZES,
+)
 
-__all__ = ["RCNMPConfig"]
+__all__ = [
+    "PRESETS",
+    "ModelSettings",
+    "MutationSettings",
+    "PopulationSettings",
+    "RCNMPConfig",
+    "ReplaySettings",
+    "TrainingSettings",
+]
 
 
-@dataclass(frozen=True)
-class RCNMPConfig(BaseConfig):
-    """Every setting of RC-NMP. Defaults: RC-NMP+ on the paper's bottle-passing settings
-    (DESIGN section 3 plus the changes listed in the module docstring); :meth:`paper` is the
-    published method unchanged.
+@config
+class ModelSettings(SettingsGroup):
+    """The Neural Process (paper section III; :class:`~rcnmp_opt.rcnmp.model.RCNMP`)."""
 
-    >>> RCNMPConfig().latent_dim, RCNMPConfig.via_points().latent_dim
-    (16, 4)
-    >>> RCNMPConfig.paper().latent_sampling, RCNMPConfig().latent_sampling
-    ('prior', 'elite')
-    """
-
-    population_size: int = 40
-    """Candidates per generation: sampled ones plus crossover children (paper: 20 + 20)."""
-    crossover_fraction: float = 0.5
-    """Share of the population made by crossover (rounded down to an even number)."""
-
-    # --- model -----------------------------------------------------------------------------
     latent_dim: int = 16
-    """Size of the latent ``z``."""
+    """Size of the latent z (paper: 16 bottle, 4 via points)."""
     encoder_layers: tuple[int, ...] = (128, 128, 64, 32, 16)
-    """Hidden sizes of the shared observation encoder."""
+    """Hidden sizes of the shared observation encoder (paper, bottle)."""
     decoder_layers: tuple[int, ...] = (128, 128, 64, 32)
-    """Hidden sizes of the decoder."""
+    """Hidden sizes of the decoder (paper, bottle)."""
     std_floor: float = 1e-3
-    """Floor on the decoder's standard deviation (trajectory units)."""
+    """Floor on the decoder's standard deviation, in the network's trajectory units."""
     time_features: int = 0
-    """Gaussian bumps of time given to the encoder and decoder besides ``t`` (0: ``t`` alone,
-    the paper; see :class:`~rcnmp_opt.rcnmp.model.RCNMP`). Off by default: with 16 bumps the fit of
-    a generation's 200 steps did not improve measurably, and prior samples covered only 69% of
-    the paper's IV.A demonstrations (82% without)."""
+    """Gaussian bumps of time fed to encoder and decoder besides t (0: t alone, the paper)."""
     decoder_basis: int = 32
-    """0: the paper's decoder of ``(z, t, r)``; ``K >= 2``: the decoder computes from ``(z, r)``
-    the weights of ``K`` normalized Gaussian bumps of time (see
-    :class:`~rcnmp_opt.rcnmp.model.RCNMP`). With the reward bumps below it is what lets the model
-    reproduce the buffer's best trajectories within a generation's training steps
-    (``benchmarks/results/ablation``)."""
+    """K normalized Gaussian bumps of time the decoder weights (0: decoder of (z, t, r), paper)."""
     reward_features: int = 16
-    """Gaussian bumps of the reward condition given to the decoder besides ``r`` (0: ``r``
-    alone, the paper; see :class:`~rcnmp_opt.rcnmp.model.RCNMP`)."""
+    """Gaussian bumps of the reward condition fed to the decoder besides r (0: r alone, paper)."""
+
+    def __post_init__(self) -> None:
+        check_positive_int(self, "latent_dim")
+        layers = {}
+        for name in ("encoder_layers", "decoder_layers"):
+            try:
+                layers[name] = tuple(int(x) for x in getattr(self, name))
+            except (TypeError, ValueError):
+                raise ValueError(f"{name} must be a sequence of positive sizes") from None
+            if not layers[name] or min(layers[name]) < 1:
+                raise ValueError(f"{name} must be a non-empty sequence of positive sizes")
+            object.__setattr__(self, name, layers[name])
+        check_number(self, "std_floor", positive=True)
+        for name in ("time_features", "reward_features", "decoder_basis"):  # counts of bumps
+            check_int(self, name, 0)
+            if getattr(self, name) == 1:
+                raise ValueError(f"{name} must be 0 or >= 2, got 1")
+        if self.decoder_basis and self.time_features:
+            raise ValueError("time_features and decoder_basis cannot both be set")
+
+
+@config
+class TrainingSettings(SettingsGroup):
+    """Training of the network on the replay buffer, after every generation."""
+
+    flat_names: ClassVar[dict[str, str]] = {
+        "steps_first": "train_steps_first",
+        "steps": "train_steps",
+        "elite_share": "train_elite_share",
+        "normalization": "normalize_trajectories",
+        "normalization_floor": "normalize_floor",
+    }
+
     beta: float = 0.05
-    """Weight of the KL term of the loss (paper eq. 2; the published bottle setting is 0.01).
-    With the basis decoder 0.01 let the posteriors drift so far from ``N(0, I)`` that twenty
-    prior samples covered 36-64% of the paper's IV.A demonstrations; 0.05 covers 99%."""
-
-    # --- training ------------------------------------------------------------------------------
+    """Weight of the KL term of the loss (paper eq. 2: 0.01 bottle, 1 via points)."""
     obs_max: int = 5
-    """Most observation points per training sample (at least one)."""
+    """Most observation points per training sample (paper: 5)."""
     n_targets: int = 32
-    """Target points per training sample (the horizon or more: every time point)."""
+    """Target points per training sample."""
     batch_size: int = 32
-    """Training samples per step."""
+    """Training samples per Adam step (the paper: 1)."""
     learning_rate: float = 3e-3
-    """Adam step size. The original used 1e-4 with one sample per step; mini-batches allow more
-    (the published presets use 1e-3; the basis decoder trains stably at 3e-3)."""
-    train_steps_first: int = 400
-    """Training steps after the first generation (from scratch)."""
-    train_steps: int = 200
-    """Training steps after every later generation (warm start)."""
-    normalize_trajectories: Literal["none", "mean", "best"] = "best"
-    """What the network models: raw trajectories (``"none"``), or deviations from the buffer's
-    per-time mean (``"mean"``) or from its best trajectory (``"best"``), divided by their spread."""
-    normalize_floor: float = 0.01
-    """Smallest spread used by that normalization (trajectory units)."""
-    num_threads: int | None = 1
-    """Torch intra-op threads while training and decoding (restored afterwards); None leaves
-    torch's setting alone. These networks are small: on 2 shared cores one thread was 3x faster
-    than two under load (``benchmarks/bench_optimizer.py``)."""
-    device: str = "cpu"
-    """Torch device: ``"cpu"``, ``"cuda"`` or ``"auto"`` (CUDA when available)."""
-
+    """Adam step size (paper: 1e-4 with one sample per step)."""
+    steps_first: int = 400
+    """Adam steps after the first generation (from scratch)."""
+    steps: int = 200
+    """Adam steps after every later generation (warm start)."""
     reward_condition: Literal["value", "rank"] = "rank"
-    """The network's reward input for each buffer entry: ``"value"``, the reward mapped affinely
-    onto [0, 1] (paper; :meth:`via_points`); ``"rank"``, its rank in the buffer mapped onto
-    [0, 1] (ties share the mean rank; the best is 1). Ranks keep the conditions evenly spread
-    where one outlier would squash every other reward near 1 (on the bottle task the straight
-    line scores -8.1, a clean pass about -0.2): conditioned by value, the bottle model decodes
-    about 5 cm from the best trajectories instead of 0.6 cm. Via-point rewards have no such
-    outliers, and there rank conditioning raised the error (README, RC-NMP+ ablation)."""
-    elite_count: int = 5
-    """Size of the buffer's elite: the entries whose reward is at least the ``elite_count``-th
-    best (ties included). Used by ``train_elite_share``, ``latent_sampling="elite"``,
-    ``mutation_adaptation="one_fifth"``."""
-    train_elite_share: float = 0.5
-    """Expected share of each training batch drawn from the elite (0: every entry equally
-    likely, the paper). Spends the model's few training steps where the condition 1.0 is."""
+    """The network's reward input: the reward mapped onto [0, 1] ("value", paper) or its rank."""
+    elite_share: float = 0.5
+    """Expected share of each batch drawn from the buffer's elite (0: uniform, the paper)."""
+    normalization: Literal["none", "mean", "best"] = "best"
+    """Model raw trajectories ("none", paper) or deviations from the buffer's mean or best."""
+    normalization_floor: float = 0.01
+    """Smallest spread that normalization divides by, in trajectory units."""
 
-    # --- population ---------------------------------------------------------------------------
-    latent_sampling: Literal["prior", "posterior", "elite"] = "elite"
-    """``"prior"``: ``z ~ N(0, v I)`` (paper, bottle); ``"posterior"``: around the encoding of the
-    best trajectory, ``z ~ N(mu, var + posterior_variance_add)`` (paper, via points);
-    ``"elite"``: each latent around the posterior of an elite entry drawn at random,
-    ``z ~ N(mu_i, (elite_latent_scale * std_i)^2)``, so decoding reproduces (and crossover
-    recombines) the best trajectories instead of averaging the prior's wide region."""
-    elite_latent_scale: float = 1.0
-    """Latent noise around an elite posterior, in units of its standard deviation."""
+    def __post_init__(self) -> None:
+        check_number(self, "beta")
+        for name in ("obs_max", "n_targets", "batch_size"):
+            check_positive_int(self, name)
+        check_number(self, "learning_rate", positive=True)
+        check_int(self, "steps_first", 0)
+        check_int(self, "steps", 0)
+        check_choice(self, "reward_condition", REWARD_CONDITIONS)
+        check_fraction(self, "elite_share")
+        check_choice(self, "normalization", NORMALIZATIONS)
+        check_number(self, "normalization_floor", positive=True)
+
+
+@config
+class PopulationSettings(SettingsGroup):
+    """How a generation's candidates are drawn from the model: latents and crossover."""
+
+    flat_names: ClassVar[dict[str, str]] = {
+        "latents": "latent_sampling",
+        "elite_scale": "elite_latent_scale",
+    }
+
+    latents: Literal["prior", "posterior", "elite"] = "elite"
+    """Latent sampling: the prior N(0, v I) (paper, bottle), the best's posterior, or elites'."""
+    elite_scale: float = 1.0
+    """Noise around an elite's posterior mean, in units of its standard deviation."""
     prior_variance_max: float = 10.0
-    """Prior sampling variance ``v = min(generation + 1, prior_variance_max)`` (paper: 10)."""
+    """Prior variance v = min(generation + 1, prior_variance_max) (paper: 10)."""
     posterior_variance_add: float = 14.0
-    """Variance added to the posterior's when sampling around it (via-point setting: 14)."""
+    """Variance added to the best's posterior when sampling around it (paper, via points: 14)."""
     crossover: bool = True
-    """Ablation switch: without it every candidate is a decoded sample (paper Fig. 4)."""
+    """Make part of the population by latent crossover (ablation switch, paper Fig. 4)."""
+    crossover_fraction: float = 0.5
+    """Share of the population made by crossover, rounded down to an even count (paper: 0.5)."""
     crossover_range: tuple[float, float] = (0.05, 0.75)
     """Cut time drawn uniformly in this range of normalized time (paper: [10, 150) of 200)."""
-    mutation: bool = True
-    """Ablation switch: without it candidates are decoded as they are (paper Fig. 4)."""
-    crossover_mutation: float = 1.0
-    """Mutation noise of crossover children relative to that of decoded samples (1.0: the
-    same, the paper; 0: children are the recombined parents as decoded)."""
-    mutation_sigma: float = 0.1
-    """Standard deviation of the mutation's noise knots at generation 0 (trajectory units)."""
-    mutation_decay: float = 0.002
-    """Linear decay of the noise per generation: ``max(min, sigma - decay * generation)``."""
-    mutation_min: float = 0.01
-    """Smallest mutation noise."""
-    mutation_adaptation: Literal["schedule", "one_fifth"] = "one_fifth"
-    """``"schedule"``: the noise follows :meth:`mutation_scale` (paper); ``"one_fifth"``:
-    Rechenberg's 1/5th success rule on the generation's candidates, ``sigma *= exp(
-    mutation_adaptation_rate * (p - 0.2) / 0.8)`` with ``p`` the share that beat the elite's
-    worst reward, kept in ``[mutation_min, mutation_sigma]``."""
-    mutation_adaptation_rate: float = 0.5
-    """Log-step of the 1/5th rule when every candidate succeeds (``-rate / 4`` when none does)."""
-    mutation_knots: int = 8
-    """Noise knots spread over the horizon (paper: 20)."""
-    mutation_degree: int = 3
-    """Spline degree of the noise (paper: 5 for the bottle task, 3 for via points)."""
-    initial_noise: float | None = 0.15
-    """Noise of the first population's variants of the initial trajectories (None: the
-    generation-0 mutation noise)."""
-    initial_knots: int | None = 6
-    """Noise knots of the first population (None: ``mutation_knots``). Fewer knots give smoother,
-    larger detours: with 6 knots 3% of the straight line's variants pass the bottles, with 20
-    almost none (sigma 0.15)."""
 
-    # --- replay buffer -------------------------------------------------------------------------
-    replay_keep_last: int = 10
-    """Entries of the buffer kept each generation (the most recent ones)."""
-    replay_keep_best: int = 1
-    """Best new trajectories added each generation."""
-    replay_keep_random: int | None = 2
-    """Other new trajectories added at random each generation (None: all of them)."""
-    replay_keep_elite: int = 5
-    """The buffer's ``replay_keep_elite`` best entries are never dropped (0: only the best, the
-    paper), so the elite is not forgotten after ``replay_keep_last`` generations."""
-    replay_capacity: int = 1000
-    """Hard bound on the buffer size."""
+    def __post_init__(self) -> None:
+        check_choice(self, "latents", LATENT_SAMPLERS)
+        check_number(self, "elite_scale")
+        check_number(self, "prior_variance_max", positive=True)
+        check_number(self, "posterior_variance_add")
+        if not isinstance(self.crossover, bool):
+            raise ValueError(f"crossover must be True or False, got {self.crossover!r}")
+        check_fraction(self, "crossover_fraction")
+        try:
+            lo, hi = (float(x) for x in self.crossover_range)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"crossover_range must be a pair (low, high), got {self.crossover_range!r}"
+            ) from None
+        if not 0.0 < lo < hi < 1.0:
+            raise ValueError(f"crossover_range must satisfy 0 < low < high < 1, got {(lo, hi)}")
+        object.__setattr__(self, "crossover_range", (lo, hi))
+
+
+@config
+class MutationSettings(SettingsGroup):
+    """Smoothed Gaussian noise in task space (paper III): knots of noise through a spline."""
+
+    flat_names: ClassVar[dict[str, str]] = {
+        "enabled": "mutation",
+        "sigma": "mutation_sigma",
+        "decay": "mutation_decay",
+        "sigma_min": "mutation_min",
+        "adaptation": "mutation_adaptation",
+        "adaptation_rate": "mutation_adaptation_rate",
+        "knots": "mutation_knots",
+        "degree": "mutation_degree",
+        "crossover_scale": "crossover_mutation",
+        "initial_sigma": "initial_noise",
+    }
+
+    enabled: bool = True
+    """Mutate every candidate (ablation switch, paper Fig. 4)."""
+    sigma: float = 0.1
+    """Noise knots' standard deviation at generation 0, in trajectory units (paper: 0.1)."""
+    decay: float = 0.002
+    """Linear decay of sigma per generation under the schedule (paper, bottle: 0.002)."""
+    sigma_min: float = 0.01
+    """Smallest noise (paper, bottle: 0.01)."""
+    adaptation: Literal["schedule", "one_fifth"] = "one_fifth"
+    """Noise follows the paper's schedule, or Rechenberg's 1/5th success rule."""
+    adaptation_rate: float = 0.5
+    """Log-step of the 1/5th rule when every candidate succeeds."""
+    knots: int = 8
+    """Noise knots spread over the horizon (paper: 20)."""
+    degree: int = 3
+    """Spline degree of the noise (paper: 5 bottle, 3 via points)."""
+    crossover_scale: float = 1.0
+    """Noise of crossover children relative to decoded samples' (paper: 1)."""
+    initial_sigma: float | None = 0.15
+    """Noise of the first population's variants of the initial trajectory (None: sigma)."""
+    initial_knots: int | None = 6
+    """Noise knots of the first population (None: knots)."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise ValueError(f"mutation must be True or False, got {self.enabled!r}")
+        for name in ("sigma", "decay", "sigma_min", "adaptation_rate", "crossover_scale"):
+            check_number(self, name)
+        check_number(self, "initial_sigma", optional=True)
+        check_choice(self, "adaptation", STEP_SIZES)
+        check_positive_int(self, "knots")
+        if not 1 <= self.degree < self.knots:
+            raise ValueError(
+                f"mutation_degree must be in [1, mutation_knots - 1], got {self.degree}"
+            )
+        if self.initial_knots is not None:
+            check_positive_int(self, "initial_knots")
+            if not 1 <= self.degree < self.initial_knots:
+                raise ValueError("mutation_degree must be in [1, initial_knots - 1]")
+
+    def scheduled(self, generation: int) -> float:
+        """The paper's schedule: ``max(sigma_min, sigma - decay * generation)``."""
+        return max(self.sigma_min, self.sigma - self.decay * generation)
+
+
+@config
+class ReplaySettings(SettingsGroup):
+    """What the replay buffer keeps each generation (paper III; :class:`ReplayBuffer`)."""
+
+    flat_names: ClassVar[dict[str, str]] = {
+        "keep_last": "replay_keep_last",
+        "keep_best": "replay_keep_best",
+        "keep_random": "replay_keep_random",
+        "keep_elite": "replay_keep_elite",
+        "capacity": "replay_capacity",
+    }
+
+    keep_last: int = 10
+    """Most recent entries kept each generation (paper: 10 bottle, 15 via points)."""
+    keep_best: int = 1
+    """Best new trajectories added each generation (paper: 1)."""
+    keep_random: int | None = 2
+    """Other new trajectories added at random (None: all of them; paper: 2 bottle)."""
+    keep_elite: int = 5
+    """Best entries never dropped, an elite archive (0: only the best, the paper)."""
+    capacity: int = 1000
+    """Hard bound on the buffer's size."""
+
+    def __post_init__(self) -> None:
+        for name in ("keep_last", "keep_best", "keep_elite"):
+            check_int(self, name, 0)
+        check_int(self, "keep_random", 0, optional=True)
+        check_positive_int(self, "capacity")
+
+
+@config
+class RCNMPConfig(BaseConfig):
+    """Every setting of RC-NMP. Defaults: RC-NMP+ on the paper's bottle-passing settings;
+    :meth:`paper` is the published method. Flat names work everywhere a setting is named:
+    ``RCNMPConfig(mutation_sigma=0.2)``."""
+
+    population_size: int = 40
+    """Candidates per generation: decoded samples plus crossover children (paper: 20 + 20)."""
+    elite_count: int = 5
+    """Size of the buffer's elite: entries at least the elite_count-th best reward."""
+    num_threads: int | None = 1
+    """Torch intra-op threads while training and decoding (None: leave torch's setting)."""
+    device: str = "cpu"
+    """Torch device: "cpu", "cuda[:N]" or "auto" (CUDA when available)."""
+    model: ModelSettings = ModelSettings()
+    """The network."""
+    training: TrainingSettings = TrainingSettings()
+    """Its training on the replay buffer."""
+    population: PopulationSettings = PopulationSettings()
+    """Latent sampling and crossover."""
+    mutation: MutationSettings = MutationSettings()
+    """Noise on every candidate."""
+    replay: ReplaySettings = ReplaySettings()
+    """The replay buffer."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for name in ("latent_dim", "obs_max", "n_targets", "batch_size", "mutation_knots"):
-            check_positive_int(self, name)
-        for name in (
-            "train_steps",
-            "train_steps_first",
-            "replay_keep_last",
-            "replay_keep_best",
-            "replay_keep_elite",
-        ):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
-        if self.replay_keep_random is not None and self.replay_keep_random < 0:
-            raise ValueError(
-                f"replay_keep_random must be >= 0 or None, got {self.replay_keep_random}"
-            )
-        check_positive_int(self, "replay_capacity")
         check_positive_int(self, "elite_count")
-        for name in ("time_features", "reward_features", "decoder_basis"):  # counts of bumps
-            if getattr(self, name) != 0:
-                check_positive_int(self, name)
-                if getattr(self, name) < 2:
-                    raise ValueError(f"{name} must be 0 or >= 2, got {getattr(self, name)}")
-        if self.decoder_basis and self.time_features:
-            raise ValueError("time_features and decoder_basis cannot both be set")
-        if self.initial_knots is not None:
-            check_positive_int(self, "initial_knots")
-            if not 1 <= self.mutation_degree < self.initial_knots:
-                raise ValueError("mutation_degree must be in [1, initial_knots - 1]")
-        if not 0.0 <= self.train_elite_share <= 1.0:
-            raise ValueError(f"train_elite_share must be in [0, 1], got {self.train_elite_share}")
-        if self.reward_condition not in ("value", "rank"):
-            raise ValueError(
-                f"reward_condition must be 'value' or 'rank', got {self.reward_condition!r}"
-            )
-        if self.mutation_adaptation not in ("schedule", "one_fifth"):
-            raise ValueError(
-                "mutation_adaptation must be 'schedule' or 'one_fifth', "
-                f"got {self.mutation_adaptation!r}"
-            )
-        if self.normalize_trajectories not in ("none", "mean", "best"):
-            raise ValueError(
-                "normalize_trajectories must be 'none', 'mean' or 'best', "
-                f"got {self.normalize_trajectories!r}"
-            )
-        object.__setattr__(self, "encoder_layers", tuple(int(x) for x in self.encoder_layers))
-        object.__setattr__(self, "decoder_layers", tuple(int(x) for x in self.decoder_layers))
-        object.__setattr__(self, "crossover_range", tuple(float(x) for x in self.crossover_range))
-        if (
-            not self.encoder_layers
-            or not self.decoder_layers
-            or min(self.encoder_layers + self.decoder_layers) < 1
+        check_int(self, "num_threads", 1, optional=True)
+        if not isinstance(self.device, str) or (
+            self.device not in ("cpu", "cuda", "auto") and not self.device.startswith("cuda:")
         ):
-            raise ValueError("encoder_layers and decoder_layers must be non-empty positive sizes")
-        lo, hi = self.crossover_range
-        if len(self.crossover_range) != 2 or not 0.0 < lo < hi < 1.0:
-            raise ValueError(f"crossover_range must satisfy 0 < low < high < 1, got {(lo, hi)}")
-        if not 0.0 <= self.crossover_fraction <= 1.0:
-            raise ValueError(f"crossover_fraction must be in [0, 1], got {self.crossover_fraction}")
-        for name in (
-            "beta",
-            "mutation_sigma",
-            "mutation_decay",
-            "mutation_min",
-            "elite_latent_scale",
-            "mutation_adaptation_rate",
-            "crossover_mutation",
-        ):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)!r}")
-        for name in ("learning_rate", "std_floor", "prior_variance_max"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
-        if self.posterior_variance_add < 0:
-            raise ValueError("posterior_variance_add must be non-negative")
-        if self.initial_noise is not None and not self.initial_noise >= 0:
-            raise ValueError(f"initial_noise must be non-negative, got {self.initial_noise!r}")
-        if self.latent_sampling not in ("prior", "posterior", "elite"):
-            raise ValueError(
-                "latent_sampling must be 'prior', 'posterior' or 'elite', "
-                f"got {self.latent_sampling!r}"
-            )
-        if not 1 <= self.mutation_degree < self.mutation_knots:
-            raise ValueError("mutation_degree must be in [1, mutation_knots - 1]")
-        if self.num_threads is not None:
-            check_positive_int(self, "num_threads")
-        if self.device not in ("cpu", "cuda", "auto") and not self.device.startswith("cuda:"):
             raise ValueError(f"device must be 'cpu', 'cuda[:N]' or 'auto', got {self.device!r}")
+        for name, group in _GROUPS.items():
+            if not isinstance(getattr(self, name), group):
+                raise TypeError(f"{name} must be a {group.__name__}, got {getattr(self, name)!r}")
 
     @classmethod
     def bottle(cls, **overrides: Any) -> RCNMPConfig:
         """RC-NMP+ on the bottle-passing task (the defaults)."""
-        return cls.from_overrides(None, **overrides)
+        return cls.preset("bottle", **overrides)
 
     @classmethod
     def paper(cls, **overrides: Any) -> RCNMPConfig:
-        """The published method with the bottle-passing settings (DESIGN section 3, bottle
-        column): raw trajectories, value conditioning, prior latents ``N(0, min(g + 1, 10) I)``,
-        20-knot quintic mutation decaying from 0.1, replay of the last 10 + best + 2 random.
-        Mini-batched training (``learning_rate``, ``train_steps``) is this package's documented
-        replacement for the original's single-sample steps."""
-        return cls.from_overrides(None, **{**_PAPER, **overrides})
+        """The published method with the bottle-passing settings (paper IV.C), trained in
+        mini-batches."""
+        return cls.preset("paper", **overrides)
 
     @classmethod
     def via_points(cls, **overrides: Any) -> RCNMPConfig:
-        """RC-NMP+ on the via-point task: :meth:`via_points_paper` with the RC-NMP+ changes
-        except rank conditioning (it raised the error here); the mutation starts wider (0.2)
-        and the 1/5th rule narrows it as the fit gets precise; the network models deviations
-        from the best trajectory, which it then reproduces almost exactly, and crossover
-        children get a fifth of the samples' mutation noise so that recombining two
-        reproduced elites is not drowned by it (a via point's error depends on the trajectory
-        at its time only, so a child keeps each parent's points on its side of the cut)."""
-        preset: dict[str, Any] = dict(
-            _VIA_POINTS,
-            normalize_trajectories="best",
-            reward_condition="value",
-            train_elite_share=0.5,
-            latent_sampling="elite",
-            replay_keep_elite=5,
-            mutation_adaptation="one_fifth",
-            mutation_sigma=0.2,
-            mutation_min=0.002,
-            crossover_mutation=0.2,
-            initial_noise=0.3,
-            initial_knots=8,
-        )
-        return cls.from_overrides(None, **{**preset, **overrides})
+        """RC-NMP+ on the via-point task."""
+        return cls.preset("via_points", **overrides)
 
     @classmethod
     def via_points_paper(cls, **overrides: Any) -> RCNMPConfig:
-        """The published method with the via-point settings (DESIGN section 3, via-points
-        column)."""
-        return cls.from_overrides(None, **{**_PAPER, **_VIA_POINTS, **overrides})
+        """The published method with the via-point settings (paper IV.B), trained in
+        mini-batches."""
+        return cls.preset("via_points_paper", **overrides)
 
     def mutation_scale(self, generation: int) -> float:
-        """The mutation's noise at ``generation`` (bottle setting: decays linearly to a floor)."""
-        return max(self.mutation_min, self.mutation_sigma - self.mutation_decay * generation)
+        """The scheduled mutation noise at ``generation`` (paper, bottle)."""
+        return self.mutation.scheduled(generation)
+
+
+_GROUPS = {
+    "model": ModelSettings,
+    "training": TrainingSettings,
+    "population": PopulationSettings,
+    "mutation": MutationSettings,
+    "replay": ReplaySettings,
+}
 
 
 _PAPER: dict[str, Any] = dict(
@@ -323,7 +371,7 @@ _PAPER: dict[str, Any] = dict(
     replay_keep_random=2,
     replay_keep_elite=0,
 )
-"""Fields of the published method that RC-NMP+ changes (DESIGN section 3, bottle column)."""
+"""The published method's settings that RC-NMP+ changes (paper, bottle column)."""
 
 _VIA_POINTS: dict[str, Any] = dict(
     population_size=20,
@@ -342,4 +390,28 @@ _VIA_POINTS: dict[str, Any] = dict(
     replay_keep_last=15,
     replay_keep_random=None,
 )
-"""The via-point column of DESIGN section 3 (the rest as in the bottle column)."""
+"""The published via-point settings that differ from the bottle column."""
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "bottle": {},
+    "paper": _PAPER,
+    "via_points": {
+        **_VIA_POINTS,
+        "normalize_trajectories": "best",
+        "reward_condition": "value",
+        "train_elite_share": 0.5,
+        "latent_sampling": "elite",
+        "replay_keep_elite": 5,
+        "mutation_adaptation": "one_fifth",
+        "mutation_sigma": 0.2,
+        "mutation_min": 0.002,
+        "crossover_mutation": 0.2,
+        "initial_noise": 0.3,
+        "initial_knots": 8,
+    },
+    "via_points_paper": {**_PAPER, **_VIA_POINTS},
+}
+"""Preset name -> flat overrides of the defaults (``docs/method.md`` says why each differs)."""
+
+RCNMPConfig.presets = PRESETS
+RCNMPConfig.family_presets = {"via_points": "via_points"}

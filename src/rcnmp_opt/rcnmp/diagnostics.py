@@ -24,7 +24,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from rcnmp_opt.rcnmp.optimizer import RCNMPOptimizer, torch_threads
+from rcnmp_opt.core.threads import torch_threads
+from rcnmp_opt.rcnmp.optimizer import RCNMPOptimizer
 
 __all__ = ["conditional_fidelity"]
 
@@ -60,7 +61,7 @@ def conditional_fidelity(
         RuntimeError: the model has not been trained yet.
         ValueError: ``n_samples < 1``, a quantile outside ``[0, 1]`` or a negative ``band``.
     """
-    if opt._trained_steps == 0 or len(opt.buffer) == 0:
+    if not opt.is_trained or len(opt.buffer) == 0:
         raise RuntimeError("conditional_fidelity needs a trained model: tell() a generation first")
     if not isinstance(n_samples, int) or n_samples < 1:
         raise ValueError(f"n_samples must be a positive integer, got {n_samples!r}")
@@ -83,7 +84,7 @@ def conditional_fidelity(
             nearest = int(np.argmin(np.abs(position - q)))
             in_band = np.flatnonzero(np.abs(position - q) <= band)
             in_band = np.union1d(in_band, [nearest]).astype(int)
-            z = opt._sample_latents(n_samples, generator)
+            z = opt.sample_latents(n_samples, generator)
             decoded = opt.decode(z, float(conds[nearest]))  # (n, T, d)
             gaps = np.linalg.norm(decoded[:, None] - trajs[in_band][None], axis=-1)  # (n, b, T)
             mean_gap = gaps.mean(-1)  # (n, b)

@@ -298,7 +298,7 @@ def _save_population(
 def _fidelity(opt: Any) -> list[dict[str, Any]] | None:
     """The conditional-fidelity row of an RC-NMP optimizer with a trained model, else None.
     Measured with a private generator: logging it never changes the run."""
-    if not isinstance(opt, RCNMPOptimizer) or opt._trained_steps == 0:
+    if not isinstance(opt, RCNMPOptimizer) or not opt.is_trained:
         return None
     rows = conditional_fidelity(opt)
     return [{k: v for k, v in r.items() if k != "generation"} for r in rows]

@@ -1,0 +1,281 @@
+"""The variant choices of RC-NMP as small objects, one per variant (``docs/method.md``).
+
+A config names each choice (``training.reward_condition = "rank"``); the optimizer builds the
+named object once, in its constructor, from these tables. A new variant is a new entry here,
+not another ``if`` in the optimizer:
+
+- :data:`REWARD_CONDITIONS`: how buffer rewards become the network's reward input in [0, 1];
+- :class:`Normalizer` (:data:`NORMALIZATIONS`): what the network models (raw trajectories or
+  deviations from the buffer's mean or best, in units of their spread);
+- :data:`LATENT_SAMPLERS`: where a generation's latents come from;
+- :data:`STEP_SIZES`: how the mutation's noise evolves over generations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import torch
+
+    from rcnmp_opt.rcnmp.config import MutationSettings, PopulationSettings
+    from rcnmp_opt.rcnmp.optimizer import RCNMPOptimizer
+
+__all__ = [
+    "LATENT_SAMPLERS",
+    "NORMALIZATIONS",
+    "REWARD_CONDITIONS",
+    "STEP_SIZES",
+    "EliteLatents",
+    "LatentSampler",
+    "Normalizer",
+    "OneFifthRule",
+    "PosteriorLatents",
+    "PriorLatents",
+    "ScheduledStepSize",
+    "StepSize",
+    "rank_condition",
+    "value_condition",
+]
+
+
+# ------------------------------------------------------------------------ reward conditions
+
+
+def value_condition(rewards: np.ndarray) -> np.ndarray:
+    """Rewards (N,) mapped affinely onto [0, 1], worst 0, best 1 (the paper); all ones when
+    equal."""
+    span = rewards.max() - rewards.min()
+    if span <= 0:
+        return np.ones_like(rewards)
+    return (rewards - rewards.min()) / span
+
+
+def rank_condition(rewards: np.ndarray) -> np.ndarray:
+    """Ranks of the rewards (N,) mapped onto [0, 1], best 1, ties sharing their mean rank: one
+    outlier cannot squash the other conditions together (RC-NMP+)."""
+    if rewards.max() - rewards.min() <= 0:
+        return np.ones_like(rewards)
+    ranks = _mean_ranks(rewards)
+    return ranks / ranks.max() if ranks.max() > 0 else np.ones_like(rewards)
+
+
+def _mean_ranks(r: np.ndarray) -> np.ndarray:
+    """Ranks 0 (worst) to N-1 of ``r`` (N,), ties given their mean rank."""
+    order = np.argsort(r, kind="stable")
+    ranks = np.empty(len(r))
+    ranks[order] = np.arange(len(r), dtype=float)
+    _, inverse, counts = np.unique(r, return_inverse=True, return_counts=True)
+    sums = np.bincount(inverse, weights=ranks)
+    return sums[inverse] / counts[inverse]
+
+
+REWARD_CONDITIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+    "value": value_condition,
+    "rank": rank_condition,
+}
+"""``training.reward_condition`` -> rewards (N,) to conditions (N,) in [0, 1]."""
+
+
+# ------------------------------------------------------------------------ normalization
+
+NORMALIZATIONS = ("none", "mean", "best")
+"""``training.normalization``: raw trajectories, or deviations from the buffer's per-time mean
+or from its best trajectory, divided by their spread per dimension."""
+
+
+class Normalizer:
+    """Maps trajectories between task units and the network's units.
+
+    Refitted to the replay buffer before every training; the latents decoded until the next
+    training are mapped back with the same fit. ``mode="none"`` leaves values as they are.
+    """
+
+    def __init__(self, mode: str, floor: float) -> None:
+        if mode not in NORMALIZATIONS:
+            raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {mode!r}")
+        self.mode, self.floor = mode, floor
+        self.mean: np.ndarray | None = None
+        """array (T, d): the reference subtracted (per time point)."""
+        self.scale: np.ndarray | None = None
+        """array (d,): the spread divided by (at least ``floor``)."""
+
+    @property
+    def active(self) -> bool:
+        return self.mode != "none"
+
+    def fit(self, trajectories: np.ndarray, best_index: int | None) -> None:
+        """Fit to a buffer's trajectories (N, T, d) whose best entry is ``best_index``."""
+        if self.mode == "best" and best_index is not None:
+            self.mean = trajectories[best_index]
+        else:
+            self.mean = trajectories.mean(axis=0)
+        spread = np.sqrt(((trajectories - self.mean) ** 2).mean(axis=(0, 1)))  # (d,)
+        self.scale = np.maximum(spread, self.floor)
+
+    def transform(self, trajectories: np.ndarray) -> np.ndarray:
+        """Whole trajectories (..., T, d) in the network's units."""
+        if not self.active:
+            return trajectories
+        return (trajectories - self.mean) / self.scale
+
+    def points(self, y: np.ndarray, time_index: np.ndarray) -> torch.Tensor:
+        """Values ``y`` (n, d) at ``time_index`` (n,) in the network's units, as float32."""
+        import torch
+
+        if self.active:
+            assert self.mean is not None
+            y = (y - self.mean[time_index]) / self.scale
+        return torch.as_tensor(y, dtype=torch.float32)
+
+    def inverse(self, y: torch.Tensor) -> np.ndarray:
+        """Network outputs (n, T, d) back in task units, float64."""
+        out: np.ndarray = y.double().cpu().numpy()
+        if self.active:
+            out = out * self.scale + self.mean
+        return out
+
+
+# ------------------------------------------------------------------------ latent sampling
+
+
+class LatentSampler(Protocol):
+    """Draws a generation's latents (decoded at the best reward so far)."""
+
+    def sample(self, opt: RCNMPOptimizer, n: int, generator: torch.Generator) -> torch.Tensor:
+        """``n`` latents, shape (n, latent_dim), on the optimizer's device."""
+        ...
+
+
+@dataclass
+class PriorLatents:
+    """``z ~ N(0, v I)`` with ``v = min(generation + 1, prior_variance_max)`` (paper, bottle)."""
+
+    settings: PopulationSettings
+
+    def sample(self, opt: RCNMPOptimizer, n: int, generator: torch.Generator) -> torch.Tensor:
+        eps = opt.standard_normal(n, generator)
+        var = min(opt.generation + 1.0, self.settings.prior_variance_max)
+        return eps * var**0.5
+
+
+@dataclass
+class PosteriorLatents:
+    """Around the encoding of the best trajectory: ``z ~ N(mu, var + posterior_variance_add)``
+    (paper, via points), observed at ``obs_max`` random time points."""
+
+    settings: PopulationSettings
+
+    def sample(self, opt: RCNMPOptimizer, n: int, generator: torch.Generator) -> torch.Tensor:
+        eps = opt.standard_normal(n, generator)
+        best = opt.buffer.best_index()
+        assert best is not None
+        mu, logvar = opt.encode_entries(np.array([best]), generator)  # its condition is 1.0
+        return mu + (logvar.exp() + self.settings.posterior_variance_add).sqrt() * eps
+
+
+@dataclass
+class EliteLatents:
+    """Each latent around the posterior of an elite entry drawn at random,
+    ``z ~ N(mu_i, (elite_scale * std_i)^2)`` (RC-NMP+): decoding reproduces, and crossover
+    recombines, the best trajectories instead of averaging the prior's wide region."""
+
+    settings: PopulationSettings
+
+    def sample(self, opt: RCNMPOptimizer, n: int, generator: torch.Generator) -> torch.Tensor:
+        import torch
+
+        eps = opt.standard_normal(n, generator)
+        elite = opt.elite_indices()
+        pick = torch.randint(len(elite), (n,), generator=generator).numpy()
+        mu, logvar = opt.encode_entries(elite[pick], generator)
+        return mu + self.settings.elite_scale * torch.exp(0.5 * logvar) * eps
+
+
+LATENT_SAMPLERS: dict[str, Callable[[PopulationSettings], LatentSampler]] = {
+    "prior": PriorLatents,
+    "posterior": PosteriorLatents,
+    "elite": EliteLatents,
+}
+"""``population.latents`` -> the sampler's class (built from the population settings)."""
+
+
+# ------------------------------------------------------------------------ mutation step size
+
+
+class StepSize(Protocol):
+    """The mutation's noise over generations."""
+
+    def scale(self, generation: int) -> float:
+        """The noise of the generation being proposed (trajectory units)."""
+        ...
+
+    def adapt(self, rewards: np.ndarray, threshold: float) -> None:
+        """Learn from a told generation: its rewards (N,), failed ones ``-inf``, against the
+        elite's worst reward in the buffer the generation was proposed from."""
+        ...
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+@dataclass
+class ScheduledStepSize:
+    """The paper's schedule: ``max(sigma_min, sigma - decay * generation)``."""
+
+    settings: MutationSettings
+
+    def scale(self, generation: int) -> float:
+        return self.settings.scheduled(generation)
+
+    def adapt(self, rewards: np.ndarray, threshold: float) -> None:
+        del rewards, threshold
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"mutation_sigma": self.settings.sigma, "success_rate": None}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        del state
+
+
+class OneFifthRule:
+    """Rechenberg's 1/5th success rule (RC-NMP+): a candidate succeeds when it beats the elite's
+    worst reward; ``sigma *= exp(adaptation_rate * (p - 0.2) / 0.8)`` with ``p`` the share that
+    succeeded, kept in ``[sigma_min, sigma]``."""
+
+    def __init__(self, settings: MutationSettings) -> None:
+        self.settings = settings
+        self.sigma = settings.sigma
+        """The current noise."""
+        self.success_rate: float | None = None
+        """Share of the last told generation that beat the elite."""
+
+    def scale(self, generation: int) -> float:
+        del generation
+        return self.sigma
+
+    def adapt(self, rewards: np.ndarray, threshold: float) -> None:
+        s = self.settings
+        self.success_rate = float(np.mean(rewards > threshold))
+        step = s.adaptation_rate * (self.success_rate - 0.2) / 0.8
+        self.sigma = float(np.clip(self.sigma * np.exp(step), s.sigma_min, s.sigma))
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"mutation_sigma": self.sigma, "success_rate": self.success_rate}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.sigma = float(state.get("mutation_sigma", self.settings.sigma))
+        rate = state.get("success_rate")
+        self.success_rate = None if rate is None else float(rate)
+
+
+STEP_SIZES: dict[str, Callable[[MutationSettings], StepSize]] = {
+    "schedule": ScheduledStepSize,
+    "one_fifth": OneFifthRule,
+}
+"""``mutation.adaptation`` -> the step-size rule's class (built from the mutation settings)."""
