@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from rcnmp_opt.cli import main, parse_seeds
-from rcnmp_opt.running.runner import HISTORY_FIELDS, optimize, read_history
+from rcnmp_opt.running.rundir import read_history
+from rcnmp_opt.running.runner import HISTORY_FIELDS, optimize
 
 ENV = "rcnmp/BottlePassing2D-v0"
 TINY = [

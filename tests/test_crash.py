@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rcnmp_opt.running.runner import optimize, read_history
+from rcnmp_opt.running.rundir import read_history
+from rcnmp_opt.running.runner import optimize
 
 ENV = "rcnmp/BottlePassing2D-v0"
 CASES = {

@@ -22,8 +22,10 @@ import rcnmp_opt
 from rcnmp_opt.baselines.cmaes import CMAES
 from rcnmp_opt.cli import main
 from rcnmp_opt.envs.bottle2d import BottlePassing2DEnv
-from rcnmp_opt.running.ray_backend import RAY_MISSING, RayEvaluator, RunJob, _run_job, require_ray
-from rcnmp_opt.running.runner import EvaluationError, optimize, read_history
+from rcnmp_opt.running.ray_backend import RAY_MISSING, RayEvaluator, require_ray
+from rcnmp_opt.running.rundir import read_history
+from rcnmp_opt.running.runner import EvaluationError, optimize
+from rcnmp_opt.running.sweep import Job, _ray_task
 
 ENV = "rcnmp/BottlePassing2D-v0"
 HAVE_RAY = importlib.util.find_spec("ray") is not None
@@ -111,17 +113,17 @@ def test_a_missing_ray_extra_is_a_clear_error(
 def test_a_remote_task_ships_its_run_folder_back(tmp_path: Path) -> None:
     """The task body for a node that cannot see the sweep folder (no Ray needed): it runs in a
     scratch folder and returns the files, a resumed run included."""
-    job = RunJob(ENV, "cmaes", 3, 40, str(tmp_path / "nowhere"), settings={"population_size": 10})
-    failed, files = _run_job(job, (str(tmp_path / "no-probe"), "token"), None)
-    assert failed == 0 and files is not None and not (tmp_path / "nowhere").exists()
-    assert set(files) >= {"config.json", "history.jsonl", "best.npy", "checkpoint.pt"}
+    job = Job(ENV, "cmaes", 3, 40, str(tmp_path / "nowhere"), settings={"population_size": 10})
+    result, files = _ray_task(job, "resume", False, (str(tmp_path / "no-probe"), "token"), None)
+    assert result.ok and files is not None and not (tmp_path / "nowhere").exists()
+    assert set(files) >= {"config.json", "history.jsonl", "best.npy", "checkpoint.pt", "job.json"}
     here = optimize(ENV, "cmaes", budget=40, seed=3, settings={"population_size": 10})
     (tmp_path / "shipped").mkdir()
     (tmp_path / "shipped/history.jsonl").write_bytes(files["history.jsonl"])
     assert _rows(tmp_path / "shipped") == _strip(here.history)
 
-    longer = dataclasses.replace(job, budget=60, resume=True)
-    _, files2 = _run_job(longer, (str(tmp_path / "no-probe"), "token"), files)
+    longer = dataclasses.replace(job, budget=60)
+    _, files2 = _ray_task(longer, "resume", False, (str(tmp_path / "no-probe"), "token"), files)
     assert files2 is not None
     (tmp_path / "shipped/history.jsonl").write_bytes(files2["history.jsonl"])
     full = optimize(ENV, "cmaes", budget=60, seed=3, settings={"population_size": 10})

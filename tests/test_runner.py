@@ -25,13 +25,12 @@ from rcnmp_opt.baselines.cmaes import CMAES
 from rcnmp_opt.core import checkpoint
 from rcnmp_opt.envs.bottle2d import BottlePassing2DEnv
 from rcnmp_opt.rcnmp.diagnostics import conditional_fidelity
+from rcnmp_opt.running.rundir import RUN_FORMAT, read_history
 from rcnmp_opt.running.runner import (
     HISTORY_FIELDS,
-    RUN_FORMAT,
     WorkerCrashError,
     candidate_seed,
     optimize,
-    read_history,
 )
 
 ENV = "rcnmp/BottlePassing2D-v0"

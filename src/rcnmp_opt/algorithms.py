@@ -76,8 +76,9 @@ def setting_names(name: str) -> list[str]:
 
 def check_settings(name: str, settings: Mapping[str, Any]) -> None:
     """Raise :class:`UnknownSettingError` naming the first unknown key of ``settings``."""
+    config_class = get_algorithm(name).config_class
+    unknown = sorted(k for k in settings if not config_class.is_setting(k))
     valid = setting_names(name)
-    unknown = sorted(set(settings) - set(valid))
     if unknown:
         raise UnknownSettingError(
             f"unknown setting {unknown[0]!r} for algorithm {name!r}"
@@ -98,14 +99,16 @@ def make_optimizer(
     env: Any,
     seed: int | None = None,
     settings: Mapping[str, Any] | None = None,
+    preset: str | None = None,
 ) -> BaseOptimizer:
-    """``get_algorithm(name).from_env(env, seed=seed, **settings)``.
+    """``get_algorithm(name).from_env(env, seed=seed, preset=preset, **settings)``.
 
     Args:
         name: a key of :data:`ALGORITHMS`.
         env: a Gymnasium environment with a ``(T, d)`` action space.
         seed: the optimizer's seed (its own numpy and torch generators).
-        settings: config fields to override; lists become tuples.
+        settings: settings to override (flat names or dotted paths); lists become tuples.
+        preset: a preset of the algorithm's config (``config_class.presets``), or None.
 
     Raises:
         UnknownAlgorithmError: ``name`` is not registered.
@@ -117,7 +120,7 @@ def make_optimizer(
     cls = get_algorithm(name)
     check_settings(name, settings)
     try:
-        return cls.from_env(env, seed=seed, **settings)
+        return cls.from_env(env, seed=seed, preset=preset, **settings)
     except TypeError as exc:
         # A config raises TypeError for unknown names; anything that slipped past the check
         # above (a setting a subclass rejects) gets the same message form.

@@ -209,11 +209,12 @@ def _shutdown_ray(started: bool) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from rcnmp_opt.algorithms import check_settings, parse_settings
+    from rcnmp_opt.algorithms import ALGORITHMS, get_algorithm, parse_settings
     from rcnmp_opt.running.runner import optimize
 
-    settings = parse_settings(args.set)
-    check_settings(args.algo, settings)
+    settings = parse_settings(args.set)  # checked by optimize, before any file is written
+    if args.algo.strip().lower() not in ALGORITHMS:
+        get_algorithm(args.algo)  # raises UnknownAlgorithmError naming the known ones
     workers = _check_workers(args.workers)
     env_kwargs = _json_object(args.env_kwargs, "--env-kwargs")
     started = _connect_ray(args)
@@ -321,81 +322,14 @@ def _per_env_kwargs(env_kwargs: dict[str, Any], envs: list[str]) -> dict[str, di
     return {e: dict(env_kwargs) for e in envs}
 
 
-_Job = tuple[str, str, int, Path]  # env, algo, seed, run folder
-
-
-def _compare_here(
-    jobs: list[_Job],
-    budget: int,
-    workers: int | None,
-    env_kwargs: dict[str, dict[str, Any]],
-    settings: dict[str, dict[str, Any]],
-    args: argparse.Namespace,
-    out: Path,
-    done: Any,
-) -> int:
-    """The runs one after the other in this process; returns the failed rollouts."""
-    from rcnmp_opt.running.runner import optimize
-
-    failed = 0
-    for env, algo, seed, run_dir in jobs:
-        bar = ProgressBar(
-            f"{algo} {_env_dirname(env)} seed {seed}", disable=args.quiet, leave=False
-        )
-        result = optimize(
-            env,
-            algo,
-            budget=budget,
-            seed=seed,
-            out=run_dir,
-            workers=workers,
-            resume=args.resume,
-            env_kwargs=env_kwargs[env],
-            settings=settings[algo],
-            callbacks=[bar],
-        )
-        failed += len(result.failures)
-        done(1)
-    return failed
-
-
-def _compare_on_ray(
-    jobs: list[_Job],
-    budget: int,
-    workers: int | None,
-    env_kwargs: dict[str, dict[str, Any]],
-    settings: dict[str, dict[str, Any]],
-    args: argparse.Namespace,
-    out: Path,
-    done: Any,
-) -> int:
-    """Every run a Ray task, their folders gathered under ``out``; returns the failed rollouts."""
-    from rcnmp_opt.running.ray_backend import RunJob, run_on_ray
-
-    ray_jobs = [
-        RunJob(
-            env,
-            algo,
-            seed,
-            budget,
-            str(run_dir),
-            env_kwargs[env],
-            settings[algo],
-            resume=args.resume,
-            workers=workers,
-        )
-        for env, algo, seed, run_dir in jobs
-    ]
-    return sum(run_on_ray(ray_jobs, out, on_done=lambda *_: done(1)))
-
-
 def _cmd_compare(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
     from rcnmp_opt.algorithms import ALGORITHMS, as_setting_value, check_settings
+    from rcnmp_opt.running import rundir
     from rcnmp_opt.running.plotting import plot_dir
-    from rcnmp_opt.running.results import load_run, summarize, write_summary_csv, write_summary_md
-    from rcnmp_opt.running.runner import CHECKPOINT_FILE, HISTORY_FILE
+    from rcnmp_opt.running.results import summarize, write_summary_csv, write_summary_md
+    from rcnmp_opt.running.sweep import Job, run_sweep
 
     cfg = load_compare_config(args.config) if args.config else {}
     algos = _str_list(args.algos if args.algos is not None else cfg.get("algos", ""), "algos")
@@ -405,55 +339,81 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     workers = _check_workers(args.workers if args.workers is not None else cfg.get("workers"))
     if not isinstance(budget, int) or isinstance(budget, bool) or budget < 1:
         raise UsageError(f"give a positive --budget (or budget in the config), got {budget!r}")
+    if not isinstance(args.jobs, int) or args.jobs < 1:
+        raise UsageError(f"--jobs must be a positive integer, got {args.jobs!r}")
+    if args.backend == "ray" and args.jobs != 1:
+        raise UsageError("--jobs applies to --backend process (Ray schedules the runs itself)")
     for a in algos:
         if a not in ALGORITHMS:
             raise UsageError(f"unknown algorithm {a!r}; known algorithms: {', '.join(ALGORITHMS)}")
     settings = {a: dict(cfg.get("settings", {}).get(a, {})) for a in algos}
-    for a, s in settings.items():
-        check_settings(a, s)
+    for a, st in settings.items():
+        check_settings(a, st)
     env_kwargs = _per_env_kwargs(dict(cfg.get("env_kwargs", {})), envs)
 
     out = Path(args.out)
     jobs = [
-        (env, algo, seed, out / _env_dirname(env) / algo / f"seed{seed}")
+        Job(
+            env,
+            algo,
+            seed,
+            budget,
+            str(out / _env_dirname(env) / algo / f"seed{seed}"),
+            env_kwargs=env_kwargs[env],
+            settings={k: as_setting_value(v) for k, v in settings[algo].items()},
+            workers=workers,
+        )
         for env in envs
         for algo in algos
         for seed in seeds
     ]
     if not args.resume:
-        taken = [
-            str(d)
-            for *_, d in jobs
-            if (d / HISTORY_FILE).exists() or (d / CHECKPOINT_FILE).exists()
-        ]
+        taken = [j.out for j in jobs if rundir.holds_run(Path(j.out))]
         if taken:
             raise UsageError(
                 f"{len(taken)} run folder(s) already exist (first: {taken[0]}); "
                 "pass --resume to continue them or choose another --out"
             )
-    run_settings = {a: {k: as_setting_value(v) for k, v in settings[a].items()} for a in algos}
     started = _connect_ray(args)
     outer = tqdm(total=len(jobs), desc="runs", unit="run", disable=args.quiet, position=0)
+
+    def bars(job: Job) -> list[Any]:
+        desc = f"{job.algo} {_env_dirname(job.env)} seed {job.seed}"
+        return [ProgressBar(desc, disable=args.quiet, leave=False)]
+
     try:
-        run_all = _compare_on_ray if args.backend == "ray" else _compare_here
-        failed_rollouts = run_all(
-            jobs, budget, workers, env_kwargs, run_settings, args, out, outer.update
+        results = run_sweep(
+            jobs,
+            parallel=args.jobs,
+            backend=args.backend,
+            existing="resume",
+            check_code=False,
+            on_done=lambda *_: outer.update(1),
+            callbacks=bars,
         )
     finally:
         outer.close()
         _shutdown_ray(started)
-    rows = summarize([load_run(d) for *_, d in jobs])
+    finished = [r for r in results if r.ok]
+    rows = summarize([rundir.load_run(r.job.out) for r in finished])
     write_summary_csv(rows, out / "summary.csv")
     write_summary_md(rows, out / "summary.md")
-    figures = plot_dir(out)
+    failed_runs = [r for r in results if not r.ok]
+    if failed_runs:
+        with open(out / "summary.md", "a") as f:
+            f.write(f"\nRuns that failed ({len(failed_runs)} of {len(results)}):\n\n")
+            f.writelines(f"- {r.job.name}: {r.error}\n" for r in failed_runs)
+    figures = plot_dir(out) if finished else []
+    failed_rollouts = sum(r.failed_rollouts for r in finished)
     if not args.quiet:
         print((out / "summary.md").read_text(), end="")
         if failed_rollouts:
-            where = "the warnings above" if args.backend == "process" else "failed_ids in history"
-            print(f"failed rollouts: {failed_rollouts} (see {where})")
+            print(f"failed rollouts: {failed_rollouts} (see failed_ids in the histories)")
         for path in [out / "summary.csv", out / "summary.md", *figures]:
             print(f"wrote {path}")
-    return 0
+    for r in failed_runs:
+        print(f"{PROG} compare: error: run {r.job.name} failed: {r.error}", file=sys.stderr)
+    return 1 if failed_runs else 0
 
 
 # ---------------------------------------------------------------------------------- plot
@@ -506,13 +466,15 @@ def _cmd_render(args: argparse.Namespace) -> int:
     traj_path = Path(args.trajectory)
     env_id, env_kwargs, seed = args.env, {}, args.seed
     if traj_path.is_dir():  # a run folder: its best trajectory, env and seed
-        cfg_path = traj_path / "config.json"
+        from rcnmp_opt.running import rundir
+
+        cfg_path = traj_path / rundir.CONFIG_FILE
         if cfg_path.is_file():
             cfg = json.loads(cfg_path.read_text())
             env_id = env_id or cfg["env"]["id"]
             env_kwargs = dict(cfg["env"].get("kwargs") or {})
             seed = cfg.get("seed") if seed is None else seed
-        traj_path = traj_path / "best.npy"
+        traj_path = traj_path / rundir.BEST_FILE
     if env_id is None:
         raise UsageError("give --env (or a run folder as --trajectory)")
     env_kwargs.update(_json_object(args.env_kwargs, "--env-kwargs"))
@@ -657,9 +619,15 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="rollout worker processes per run (default 1: the run's own process)",
     )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="runs at a time in worker processes (default 1: one after the other, here)",
+    )
     backend_options(
         p,
-        "one run after the other",
+        "--jobs runs at a time on this machine",
         "every run a Ray task reserving --workers CPUs; the run folders are gathered here",
     )
     p.add_argument("--resume", action="store_true", help="continue (or skip) existing runs")

@@ -16,19 +16,12 @@ from pathlib import Path
 
 from rcnmp_opt.cli import ProgressBar, print_summary
 from rcnmp_opt.running.plotting import plot_dir
-from rcnmp_opt.running.runner import (
-    BEST_FILE,
-    CHECKPOINT_FILE,
-    CONFIG_FILE,
-    HISTORY_FILE,
-    POPULATION_FILE,
-    optimize,
-)
+from rcnmp_opt.running.rundir import RUN_FILES
+from rcnmp_opt.running.runner import optimize
 
 __all__ = ["main"]
 
 ENV_ID = "rcnmp/BottlePassing2D-v0"
-_RUN_FILES = (CONFIG_FILE, HISTORY_FILE, BEST_FILE, POPULATION_FILE, CHECKPOINT_FILE)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -41,7 +34,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     out = Path(args.out)
-    for name in _RUN_FILES:  # the demo's own files of an earlier demo: start afresh
+    for name in RUN_FILES:  # the demo's own files of an earlier demo: start afresh
         (out / name).unlink(missing_ok=True)
     if not args.quiet:
         print(f"RC-NMP on {ENV_ID}: {args.budget} rollouts, seed {args.seed}")

@@ -273,6 +273,15 @@ class BaseConfig:
             f"{cls.__name__} has no setting {name!r}; known settings: {', '.join(sorted(paths))}"
         )
 
+    @classmethod
+    def is_setting(cls, name: str) -> bool:
+        """Whether ``name`` is a setting's flat name or dotted path."""
+        try:
+            cls._path(name)
+        except TypeError:
+            return False
+        return True
+
     def get(self, name: str) -> Any:
         """The value of a setting by flat name or dotted path."""
         value: Any = self

@@ -305,6 +305,11 @@ class BaseOptimizer(abc.ABC):
         """Candidates asked but not yet told, oldest first."""
         return list(self._pending.values())
 
+    def run_callbacks(self) -> list[Any]:
+        """Callbacks :func:`~rcnmp_opt.optimize` installs for runs of this optimizer (before
+        the caller's): diagnostics an algorithm logs in the history. None by default."""
+        return []
+
     # ------------------------------------------------------------------ hooks
     @abc.abstractmethod
     def _propose(self, n: int) -> list[Proposal]:

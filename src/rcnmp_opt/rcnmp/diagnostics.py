@@ -19,15 +19,30 @@ changes the optimizer's random streams, so a logged run is the run it would have
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from rcnmp_opt.core.threads import torch_threads
-from rcnmp_opt.rcnmp.optimizer import RCNMPOptimizer
 
-__all__ = ["conditional_fidelity"]
+if TYPE_CHECKING:
+    from rcnmp_opt.rcnmp.optimizer import RCNMPOptimizer
+
+__all__ = ["FidelityLog", "conditional_fidelity"]
+
+
+class FidelityLog:
+    """A run callback (:class:`rcnmp_opt.running.runner.Callback`) that RC-NMP installs: the
+    history's ``fidelity`` column gets :func:`conditional_fidelity` after every generation's
+    tell, once the model is trained. Measured with a private generator: logging it never
+    changes the run."""
+
+    def history_columns(self, optimizer: RCNMPOptimizer) -> dict[str, Any]:
+        if not optimizer.is_trained:
+            return {}
+        rows = conditional_fidelity(optimizer)
+        return {"fidelity": [{k: v for k, v in r.items() if k != "generation"} for r in rows]}
 
 
 def conditional_fidelity(

@@ -127,11 +127,11 @@ class RCNMPOptimizer(BaseOptimizer):
         self.last_loss: dict[str, float] = {}
         """Loss, NLL and KL of the last training step."""
 
-    @classmethod
-    def _env_preset(cls, env: Any) -> str | None:
-        """The preset of the task family the environment declares (``task_family``)."""
-        family = getattr(getattr(env, "unwrapped", env), "task_family", None)
-        return "via_points" if family == "via_points" else None
+    def run_callbacks(self) -> list[Any]:
+        """Runs log the model's conditional fidelity in the history's ``fidelity`` column."""
+        from rcnmp_opt.rcnmp.diagnostics import FidelityLog
+
+        return [FidelityLog()]
 
     @property
     def is_trained(self) -> bool:

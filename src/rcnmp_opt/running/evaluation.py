@@ -35,6 +35,7 @@ __all__ = [
     "candidate_seed",
     "evaluate_one",
     "make_env",
+    "process_context",
 ]
 
 
@@ -100,6 +101,30 @@ class PopulationBackend(Protocol):
 _local = threading.local()  # per thread (thread pools) and per process (process pools)
 
 
+def process_context(preload: Sequence[str] = ()) -> multiprocessing.context.BaseContext:
+    """The one way this package starts worker processes (rollout pools and sweeps): forkserver
+    where available, as stable-baselines3 does (a forked copy of a process running torch
+    threads is not safe), else spawn. Workers fork from a server that has imported the light
+    part of the package once (rollouts, environments: no torch), and the modules ``preload``
+    (an environment's own, so that every worker need not import it again). The preload takes
+    effect when the server starts: the first time this process makes a pool."""
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+    if ctx.get_start_method() == "forkserver":
+        ctx.set_forkserver_preload(["rcnmp_opt", "rcnmp_opt.running.evaluation", *preload])
+    return ctx
+
+
+def _entry_module(spec: EnvSpec) -> list[str]:
+    """The module of the environment's entry point, when it is a string, else none."""
+    try:
+        entry = gym.spec(spec.make).entry_point if isinstance(spec.make, str) else spec.make
+        entry = getattr(entry, "entry_point", entry)
+    except Exception:  # an id of a module not imported yet: the worker will import it
+        return []
+    return [entry.split(":")[0]] if isinstance(entry, str) and ":" in entry else []
+
+
 def make_env(spec: EnvSpec) -> Any:
     """A fresh environment built from ``spec`` (in a worker: registers the ``rcnmp/...`` ids)."""
     import rcnmp_opt  # noqa: F401  (registers the rcnmp/... ids in a fresh worker)
@@ -124,6 +149,10 @@ def _worker_init(spec: EnvSpec) -> None:
     the first evaluation (an initializer that raises would only break the pool)."""
     with contextlib.suppress(Exception):
         _worker_env(spec)
+
+
+def _ready() -> None:
+    """A no-op task: submitting it starts a worker (whose initializer builds the env)."""
 
 
 def _worker_evaluate(spec: EnvSpec, trajectory: np.ndarray, reset_seed: int) -> Outcome:
@@ -192,21 +221,24 @@ class Evaluator:
             and callable(getattr(getattr(env, "unwrapped", env), "score", None))
         )
 
-    # Worker processes are started by forkserver where available (as stable-baselines3 does):
-    # a forked copy of a process that runs torch threads is not safe.
     def _pool(self) -> ProcessPoolExecutor:
         if self._owned is None:
-            methods = multiprocessing.get_all_start_methods()
-            ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
-            if ctx.get_start_method() == "forkserver":
-                # Workers fork from a server that has imported the package once (takes effect
-                # when the server starts, the first time a pool is made).
-                ctx.set_forkserver_preload(["rcnmp_opt", "rcnmp_opt.running.evaluation"])
             assert self.spec is not None
             self._owned = ProcessPoolExecutor(
-                self.workers, mp_context=ctx, initializer=_worker_init, initargs=(self.spec,)
+                self.workers,
+                mp_context=process_context(_entry_module(self.spec)),
+                initializer=_worker_init,
+                initargs=(self.spec,),
             )
         return self._owned
+
+    def start(self) -> None:
+        """Start an owned pool's workers now: they build their environments in the background
+        while the caller does other work (the first generation then finds them ready)."""
+        if self.executor is None and self.backend is None and self.workers > 1:
+            pool = self._pool()
+            for _ in range(self.workers):  # each submit to a busy pool starts another worker
+                pool.submit(_ready)
 
     def _restart(self) -> None:
         if self._owned is not None:

@@ -18,14 +18,8 @@ from typing import Any
 import numpy as np
 
 from rcnmp_opt.core.rollout import rollout
-from rcnmp_opt.running.results import (
-    RunData,
-    best_curve,
-    fidelity_curve,
-    find_runs,
-    load_run,
-    mean_curve,
-)
+from rcnmp_opt.running.results import best_curve, fidelity_curve, mean_curve
+from rcnmp_opt.running.rundir import RunData, find_runs, load_run
 
 __all__ = [
     "LEARNING_CURVE_FILE",

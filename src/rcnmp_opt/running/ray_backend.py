@@ -1,17 +1,14 @@
-"""Ray backend (the ``ray`` extra): a run's rollouts on Ray actors, a sweep's runs as Ray tasks.
+"""Ray backend (the ``ray`` extra): a run's rollouts on Ray actors.
 
-Two levels of parallelism, for work that outgrows one machine (DESIGN section 6):
+Two levels of parallelism use Ray, for work that outgrows one machine:
 
 - :class:`RayEvaluator` evaluates a run's generations on long-lived Ray actors, each holding an
   environment built once from the run's id and keyword arguments. Candidates are dispatched as
   actors free up and their outcomes put back in candidate order, so the history is the same as
   with the process pool or in the main process. ``optimize(env, algo, backend="ray")`` makes one
   for the run; pass your own (``backend=RayEvaluator(...)``) to reuse its actors across runs.
-- - :func:`run_on_ray` runs many independent runs (a ``compare`` sweep) as Ray tasks, each calling
-  :func:`rcnmp_opt.running.runner.optimize` into its run folder. A task that can see the folder
-  (same machine or a shared file system) writes it directly, generation by generation; one on
-  another node writes a scratch copy and ships the files back, which the driver writes into the
-  folder.
+- a sweep's runs as Ray tasks: :func:`rcnmp_opt.running.sweep.run_sweep` with
+  ``backend="ray"``.
 
 Ray is imported only when used; without it, :func:`require_ray` raises ``ImportError`` saying
 ``pip install 'rcnmp-opt[ray]'``. Connect to a cluster with :func:`init_ray` (``address="auto"``
@@ -23,13 +20,8 @@ or ``"ray://host:10001"``) before, or let :class:`RayEvaluator` start a local Ra
 from __future__ import annotations
 
 import math
-import os
-import secrets
-import tempfile
 from collections import deque
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
-from pathlib import Path
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -39,20 +31,14 @@ from rcnmp_opt.running.evaluation import EnvSpec, EvaluationError, Outcome, eval
 __all__ = [
     "RAY_MISSING",
     "RayEvaluator",
-    "RunJob",
     "init_ray",
     "require_ray",
-    "run_on_ray",
 ]
 
 RAY_MISSING = (
     "the Ray backend needs the 'ray' extra, which is not installed: pip install 'rcnmp-opt[ray]'"
 )
 """The message of the ``ImportError`` raised when ray is missing."""
-
-_PROBE = ".rcnmp_ray_probe"  # written by the driver into a sweep folder: "can the task see it?"
-_RUN_FILES = ("config.json", "history.jsonl", "best.npy", "population.npz")
-_CHECKPOINT = "checkpoint.pt"  # written last: a folder with it is a consistent run
 
 
 def require_ray() -> Any:
@@ -320,143 +306,3 @@ class RayEvaluator:
         if self._started_ray:
             self._ray.shutdown()
             self._started_ray = False
-
-
-# ---------------------------------------------------------------------------------- sweeps
-
-
-@dataclass(frozen=True)
-class RunJob:
-    """One run of a sweep: the arguments of :func:`rcnmp_opt.running.runner.optimize`.
-
-    Attributes:
-        out: the run folder on the driver's machine.
-        workers: rollout worker processes inside the task (the task reserves that many CPUs);
-            None or 1: rollouts in the task's process.
-    """
-
-    env: str
-    algo: str
-    seed: int
-    budget: int
-    out: str
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-    settings: dict[str, Any] = field(default_factory=dict)
-    resume: bool = False
-    workers: int | None = None
-    reset_seed: str = "run"
-
-    @property
-    def name(self) -> str:
-        """``algo on env, seed k`` (for messages)."""
-        return f"{self.algo} on {self.env}, seed {self.seed}"
-
-
-def _read_files(folder: Path) -> dict[str, bytes]:
-    return {
-        n: (folder / n).read_bytes() for n in (*_RUN_FILES, _CHECKPOINT) if (folder / n).is_file()
-    }
-
-
-def _write_files(folder: Path, files: Mapping[str, bytes]) -> None:
-    from rcnmp_opt.core.checkpoint import atomic_write_bytes
-
-    folder.mkdir(parents=True, exist_ok=True)
-    for name in sorted(files, key=lambda n: n == _CHECKPOINT):  # the checkpoint last
-        atomic_write_bytes(folder / name, files[name])
-
-
-def _run_job(
-    job: RunJob, probe: tuple[str, str], shipped: Mapping[str, bytes] | None
-) -> tuple[int, dict[str, bytes] | None]:
-    """The task: ``optimize`` into the run folder when this node sees it (the probe file reads
-    back), else into a scratch folder whose files are returned. Returns (failed rollouts,
-    files or None)."""
-    from rcnmp_opt.running.runner import optimize
-
-    path, token = probe
-    try:
-        direct = Path(path).read_text() == token
-    except OSError:
-        direct = False
-    with tempfile.TemporaryDirectory(prefix="rcnmp-ray-") as scratch:
-        out = Path(job.out) if direct else Path(scratch) / "run"
-        if not direct and shipped:
-            _write_files(out, shipped)
-        result = optimize(
-            job.env,
-            job.algo,
-            budget=job.budget,
-            seed=job.seed,
-            out=out,
-            workers=job.workers,
-            resume=job.resume,
-            env_kwargs=job.env_kwargs,
-            settings=job.settings,
-            reset_seed=job.reset_seed,  # type: ignore[arg-type]
-        )
-        return len(result.failures), None if direct else _read_files(out)
-
-
-def run_on_ray(
-    jobs: Sequence[RunJob],
-    root: str | os.PathLike[str],
-    *,
-    on_done: Callable[[RunJob, int], None] | None = None,
-) -> list[int]:
-    """Run every job as a Ray task (Ray must be connected: :func:`init_ray`); their run folders
-    end up on this machine as if run here. Returns the failed-rollout count of each job.
-
-    Args:
-        jobs: the runs; their ``out`` folders lie under ``root``.
-        root: the sweep folder (a probe file there tells tasks whether they can write directly).
-        on_done: called on the driver with each job and its failed-rollout count as it finishes.
-
-    Raises:
-        EvaluationError: a run raised or its worker died (naming the run); the runs still going
-            are cancelled, the finished ones are in their folders.
-    """
-    ray = require_ray()
-    if not ray.is_initialized():
-        raise EvaluationError(
-            "Ray is not connected: call rcnmp_opt.running.ray_backend.init_ray() first"
-        )
-    root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    jobs = [replace(job, out=str(Path(job.out).resolve())) for job in jobs]  # tasks' cwd differ
-    probe = (str((root / _PROBE).resolve()), secrets.token_hex(16))
-    Path(probe[0]).write_text(probe[1])
-    task = ray.remote(max_retries=0)(_run_job)  # a crashed run is reported, not rerun
-    pending: dict[Any, int] = {}
-    failed = [0] * len(jobs)
-    try:
-        for k, job in enumerate(jobs):
-            out = Path(job.out)
-            shipped = _read_files(out) if job.resume and out.is_dir() else None
-            cpus = max(1, job.workers or 1)
-            pending[task.options(num_cpus=cpus).remote(job, probe, shipped)] = k
-        while pending:
-            (ref,), _ = ray.wait(list(pending), num_returns=1)
-            k = pending.pop(ref)
-            job = jobs[k]
-            try:
-                failed[k], files = ray.get(ref)
-            except ray.exceptions.RayTaskError as exc:
-                cause = exc.cause if exc.cause is not None else exc
-                raise EvaluationError(
-                    f"run {job.name} failed on the Ray cluster: {type(cause).__name__}: {cause}"
-                ) from exc
-            except ray.exceptions.RayError as exc:
-                raise EvaluationError(
-                    f"the Ray worker of run {job.name} died ({type(exc).__name__}); a rollout "
-                    "that kills its process? Run it with workers > 1 to find the candidate"
-                ) from exc
-            if files is not None:
-                _write_files(Path(job.out), files)
-            if on_done is not None:
-                on_done(job, failed[k])
-    finally:
-        for ref in pending:
-            ray.cancel(ref, force=True)
-        Path(probe[0]).unlink(missing_ok=True)
-    return failed

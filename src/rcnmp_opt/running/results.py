@@ -1,4 +1,4 @@
-"""Reading run folders (written by :func:`rcnmp_opt.running.runner.optimize`) and summarizing them.
+"""Summaries of run folders (read with :func:`rcnmp_opt.running.rundir.load_run`): curves, tables.
 
 >>> from rcnmp_opt.running.results import standard_error
 >>> round(standard_error([1.0, 2.0, 3.0]), 4)
@@ -8,7 +8,6 @@
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 import statistics
@@ -19,105 +18,20 @@ from typing import Any
 
 import numpy as np
 
-from rcnmp_opt.running.runner import (
-    BEST_FILE,
-    CONFIG_FILE,
-    HISTORY_FILE,
-    POPULATION_FILE,
-    read_history,
-)
+from rcnmp_opt.running.rundir import RunData
 
 __all__ = [
     "SUMMARY_FIELDS",
-    "RunData",
     "SummaryRow",
     "best_curve",
     "fidelity_curve",
     "fidelity_entry",
-    "find_runs",
-    "is_run_dir",
-    "load_run",
     "mean_curve",
     "standard_error",
     "summarize",
     "write_summary_csv",
     "write_summary_md",
 ]
-
-
-@dataclass
-class RunData:
-    """One run folder's content.
-
-    Attributes:
-        path: the folder.
-        config: ``config.json``.
-        history: the rows of ``history.jsonl`` (a torn last line left out).
-        population: the arrays of ``population.npz`` (``trajectories`` (N, T, d), ``executed``
-            (N, T, d), ``rewards`` (N,), ``success`` (N,), ``failed`` (N,), ``ids``,
-            ``origins``, ``generation``), or None.
-        best: ``best.npy``, shape (T, d), or None.
-    """
-
-    path: Path
-    config: dict[str, Any]
-    history: list[dict[str, Any]]
-    population: dict[str, np.ndarray] | None
-    best: np.ndarray | None
-
-    @property
-    def env_id(self) -> str:
-        return str(self.config.get("env", {}).get("id"))
-
-    @property
-    def algorithm(self) -> str:
-        return str(self.config.get("algorithm"))
-
-    @property
-    def seed(self) -> int | None:
-        return self.config.get("seed")
-
-    @property
-    def evaluations(self) -> int:
-        return int(self.history[-1]["evaluations"]) if self.history else 0
-
-    @property
-    def best_reward(self) -> float:
-        value = self.history[-1]["best_reward"] if self.history else None
-        return -math.inf if value is None else float(value)
-
-    @property
-    def first_success(self) -> int | None:
-        return self.history[-1].get("first_success") if self.history else None
-
-
-def is_run_dir(path: str | os.PathLike[str]) -> bool:
-    """Whether ``path`` holds a run (``config.json`` and ``history.jsonl``)."""
-    p = Path(path)
-    return (p / CONFIG_FILE).is_file() and (p / HISTORY_FILE).is_file()
-
-
-def find_runs(root: str | os.PathLike[str]) -> list[Path]:
-    """Every run folder at or below ``root``, sorted by path."""
-    root = Path(root)
-    if is_run_dir(root):
-        return [root]
-    return sorted(p.parent for p in root.rglob(CONFIG_FILE) if is_run_dir(p.parent))
-
-
-def load_run(path: str | os.PathLike[str]) -> RunData:
-    """Read a run folder; ``ValueError`` if it is not one."""
-    p = Path(path)
-    if not is_run_dir(p):
-        raise ValueError(f"{p} is not a run folder (no {CONFIG_FILE} and {HISTORY_FILE})")
-    config = json.loads((p / CONFIG_FILE).read_text())
-    history, _ = read_history(p / HISTORY_FILE)
-    population = None
-    if (p / POPULATION_FILE).is_file():
-        with np.load(p / POPULATION_FILE, allow_pickle=False) as z:
-            population = {k: z[k] for k in z.files}
-    best = np.load(p / BEST_FILE, allow_pickle=False) if (p / BEST_FILE).is_file() else None
-    return RunData(p, config, history, population, best)
 
 
 def standard_error(values: Sequence[float]) -> float:

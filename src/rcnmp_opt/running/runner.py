@@ -1,20 +1,12 @@
 """Drive any optimizer on any episodic environment for a rollout budget, with results on disk.
 
-:func:`optimize` runs the ask/tell loop of DESIGN section 6: ask a generation, evaluate every
-candidate (one ``reset`` + one ``step`` each, in the main process, through the environment's
-batched ``score`` when it has one, in parallel through a ``concurrent.futures`` executor or a
-process pool, or on Ray actors with ``backend="ray"``), tell the rewards, record one history
-row. With ``out`` it writes a run folder::
-
-    out/
-      config.json       algorithm, every optimizer setting, env id + kwargs, version, seed, budget
-      history.jsonl     one JSON row per generation (see HISTORY_FIELDS), appended whole + fsync
-      best.npy          the best reference trajectory so far, (T, d) float64 (atomic)
-      population.npz    the last generation: trajectories, executed paths, rewards (atomic)
-      checkpoint.pt     optimizer + runner state after the last generation (atomic)
-
-and ``resume=True`` continues a killed run from its checkpoint so that the final history
-(``wall_time`` aside) and ``best.npy`` equal those of an uninterrupted run.
+:func:`optimize` runs the ask/tell loop: ask a generation, evaluate every candidate (one
+``reset`` + one ``step`` each, in the main process, through the environment's batched ``score``
+when it has one, in parallel through a ``concurrent.futures`` executor or a process pool, or on
+Ray actors with ``backend="ray"``), tell the rewards, record one history row. With ``out`` it
+writes a run folder (:mod:`rcnmp_opt.running.rundir` lists its files), and ``resume=True``
+continues a killed run from its checkpoint so that the final history (``wall_time`` aside) and
+``best.npy`` equal those of an uninterrupted run.
 
 Every rollout of a run resets the environment with the same seed (``reset_seed="run"``, the
 default): the task an optimizer optimizes must stay fixed, and ViaPoints draws its via points at
@@ -22,17 +14,17 @@ default): the task an optimizer optimizes must stay fixed, and ViaPoints draws i
 id (each candidate a fresh draw of a stochastic task, such as UR10 placement noise); both are
 deterministic, so history never depends on the number of workers.
 
-The library never prints: progress goes to callbacks (see :class:`Callback`).
+The library never prints: progress goes to callbacks (see :class:`Callback`). An optimizer may
+install callbacks of its own (:meth:`~rcnmp_opt.core.optimizer.BaseOptimizer.run_callbacks`):
+RC-NMP logs its conditional fidelity in the history's ``fidelity`` column that way.
 """
 
 from __future__ import annotations
 
-import io
-import json
 import math
 import os
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,10 +33,9 @@ from typing import Any, Literal, NamedTuple, Protocol
 import gymnasium as gym
 import numpy as np
 
-from rcnmp_opt.core import checkpoint
+from rcnmp_opt.core.checkpoint import package_version
 from rcnmp_opt.core.optimizer import BaseOptimizer, Candidate
-from rcnmp_opt.rcnmp.diagnostics import conditional_fidelity
-from rcnmp_opt.rcnmp.optimizer import RCNMPOptimizer
+from rcnmp_opt.running import rundir
 from rcnmp_opt.running.evaluation import (
     EnvSpec,
     EvaluationError,
@@ -54,15 +45,10 @@ from rcnmp_opt.running.evaluation import (
     WorkerCrashError,
     candidate_seed,
 )
+from rcnmp_opt.running.rundir import read_history
 
 __all__ = [
-    "BEST_FILE",
-    "CHECKPOINT_FILE",
-    "CONFIG_FILE",
     "HISTORY_FIELDS",
-    "HISTORY_FILE",
-    "POPULATION_FILE",
-    "RUN_FORMAT",
     "Callback",
     "CandidateFailure",
     "EvaluationError",
@@ -75,13 +61,6 @@ __all__ = [
     "optimize",
     "read_history",
 ]
-
-RUN_FORMAT = "rcnmp_opt.run/1"
-CONFIG_FILE = "config.json"
-HISTORY_FILE = "history.jsonl"
-BEST_FILE = "best.npy"
-POPULATION_FILE = "population.npz"
-CHECKPOINT_FILE = "checkpoint.pt"
 
 HISTORY_FIELDS: dict[str, str] = {
     "generation": "runner generation, 0-based",
@@ -154,10 +133,19 @@ class GenerationEvent:
 
 class Callback(Protocol):
     """Receives a run's progress. Every method is optional; a plain callable is treated as
-    ``on_generation``. ``on_generation`` returning ``False`` (not None) stops the run after that
-    generation (its files are written)."""
+    ``on_generation``.
+
+    - ``on_start(run)``: before the first generation (:class:`RunStart`);
+    - ``history_columns(optimizer)``: after each generation's tell, before its history row is
+      written: a dict of columns to set in the row (values must be JSON-able);
+    - ``on_generation(event)``: after the row is written (:class:`GenerationEvent`); returning
+      ``False`` (not None) stops the run after that generation, its files written;
+    - ``on_end(result)``: when the run ends (:class:`RunResult`).
+    """
 
     def on_start(self, run: RunStart) -> None: ...
+
+    def history_columns(self, optimizer: BaseOptimizer) -> dict[str, Any]: ...
 
     def on_generation(self, event: GenerationEvent) -> bool | None: ...
 
@@ -200,108 +188,7 @@ class RunResult:
         return self.first_success is not None
 
 
-# ---------------------------------------------------------------------------------- files
-
-
-def _json_value(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
-
-
-def _jsonable(x: Any) -> Any:
-    """``x`` as plain JSON values (tuples as lists, numpy scalars as numbers, others by repr)."""
-    return json.loads(json.dumps(x, default=lambda o: o.item() if hasattr(o, "item") else repr(o)))
-
-
-def _append_line(path: Path, row: dict[str, Any]) -> None:
-    line = (json.dumps(row) + "\n").encode()
-    with open(path, "ab") as f:  # one write of a whole line, then fsync
-        f.write(line)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def read_history(path: str | os.PathLike[str]) -> tuple[list[dict[str, Any]], str | None]:
-    """The rows of a ``history.jsonl`` and its torn last line, if any (None otherwise).
-
-    A line is torn when the file does not end with its newline (a run killed mid-write). A bad
-    line before the last raises ``ValueError``.
-    """
-    data = Path(path).read_bytes()
-    lines = data.split(b"\n")
-    torn = lines.pop().decode(errors="replace") or None  # b"" after a final newline
-    rows = []
-    for k, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: line {k + 1} is not valid JSON ({exc})") from None
-    return rows, torn
-
-
-def _save_array(path: Path, array: np.ndarray) -> None:
-    buf = io.BytesIO()
-    np.save(buf, array, allow_pickle=False)
-    checkpoint.atomic_write_bytes(path, buf.getvalue())
-
-
-def _scalar_infos(outcomes: Sequence[Outcome]) -> dict[str, np.ndarray]:
-    """``info_<key>`` arrays (N,) of the info entries that are numbers or bools in every rollout
-    that did not fail (failed rollouts: NaN, or False for bools)."""
-    ok = [o.info for o in outcomes if o.error is None]
-    out: dict[str, np.ndarray] = {}
-    for key in ok[0] if ok else ():
-        values = [i.get(key) for i in ok]
-        if all(isinstance(v, (bool, np.bool_)) for v in values):
-            out[f"info_{key}"] = np.array(
-                [o.error is None and bool(o.info.get(key)) for o in outcomes], dtype=bool
-            )
-        elif all(isinstance(v, (int, float, np.integer, np.floating)) for v in values):
-            out[f"info_{key}"] = np.array(
-                [float(o.info[key]) if o.error is None else np.nan for o in outcomes]
-            )
-    return out
-
-
-def _save_population(
-    path: Path,
-    generation: int,
-    candidates: Sequence[Candidate],
-    outcomes: Sequence[Outcome],
-) -> None:
-    trajs = np.stack([np.asarray(c.trajectory) for c in candidates])
-    executed = np.full(trajs.shape, np.nan)
-    for i, o in enumerate(outcomes):
-        e = o.info.get("executed")
-        if e is not None and np.shape(e) == trajs.shape[1:]:
-            executed[i] = e
-    arrays: dict[str, Any] = dict(
-        _scalar_infos(outcomes),
-        generation=np.int64(generation),
-        ids=np.array([c.id for c in candidates], dtype=np.int64),
-        origins=np.array([c.origin for c in candidates], dtype=str),
-        trajectories=trajs,
-        executed=executed,
-        rewards=np.array([o.reward for o in outcomes], dtype=np.float64),
-        success=np.array([o.success for o in outcomes], dtype=bool),
-        failed=np.array([o.error is not None for o in outcomes], dtype=bool),
-    )
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    checkpoint.atomic_write_bytes(path, buf.getvalue())
-
-
-# ---------------------------------------------------------------------------------- the loop
-
-
-def _fidelity(opt: Any) -> list[dict[str, Any]] | None:
-    """The conditional-fidelity row of an RC-NMP optimizer with a trained model, else None.
-    Measured with a private generator: logging it never changes the run."""
-    if not isinstance(opt, RCNMPOptimizer) or not opt.is_trained:
-        return None
-    rows = conditional_fidelity(opt)
-    return [{k: v for k, v in r.items() if k != "generation"} for r in rows]
+# ---------------------------------------------------------------------------------- helpers
 
 
 def _resolve_env(
@@ -324,7 +211,8 @@ def _resolve_env(
 def _callbacks(callbacks: Iterable[Any]) -> list[Any]:
     out = []
     for cb in callbacks:
-        if not (callable(cb) or hasattr(cb, "on_generation") or hasattr(cb, "on_start")):
+        hooks = ("on_generation", "on_start", "on_end", "history_columns")
+        if not (callable(cb) or any(hasattr(cb, h) for h in hooks)):
             raise TypeError(f"a callback must be callable or have on_generation, got {cb!r}")
         out.append(cb)
     return out
@@ -352,7 +240,7 @@ def _check_same_run(old: dict[str, Any], new: dict[str, Any], where: Path) -> No
                 f"cannot resume {where}: its {key} is {old.get(key)!r}, this run's is "
                 f"{new.get(key)!r}"
             )
-    a, b = old.get("settings", {}), new.get("settings", {})
+    a, b = _flat(old.get("settings", {})), _flat(new.get("settings", {}))
     differ = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
     if differ:
         k = differ[0]
@@ -360,6 +248,29 @@ def _check_same_run(old: dict[str, Any], new: dict[str, Any], where: Path) -> No
             f"cannot resume {where}: setting {k!r} is {a.get(k)!r} there, {b.get(k)!r} here"
             + (f" (also differ: {', '.join(differ[1:])})" if differ[1:] else "")
         )
+
+
+def _flat(settings: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested settings as ``{"group.field": value}``."""
+    out: dict[str, Any] = {}
+    for k, v in settings.items():
+        if isinstance(v, Mapping):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def _check_int(value: Any, name: str, *, optional: bool = False) -> None:
+    if optional and value is None:
+        return
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+        raise ValueError(
+            f"{name} must be a positive integer{' or None' if optional else ''}, got {value!r}"
+        )
+
+
+# ---------------------------------------------------------------------------------- optimize
 
 
 def optimize(
@@ -376,6 +287,7 @@ def optimize(
     resume: bool = False,
     env_kwargs: Mapping[str, Any] | None = None,
     settings: Mapping[str, Any] | None = None,
+    preset: str | None = None,
     reset_seed: ResetSeed = "run",
 ) -> RunResult:
     """Run ``optimizer`` on ``env`` until ``budget`` rollouts are told or it stops itself.
@@ -399,15 +311,16 @@ def optimize(
             With ``backend="ray"``, the number of Ray actors (None: one per free CPU of the
             cluster). Results keep candidate order: history depends on neither N nor backend.
         backend: ``"process"`` (this process, a process pool or ``executor``), ``"ray"`` (a
-            :class:`~rcnmp_opt.running.ray_backend.RayEvaluator` of ``workers`` actors for this run,
-            joining the connected Ray or starting a local one; needs the ``ray`` extra), or a
-            :class:`PopulationBackend` object such as a ``RayEvaluator`` you made (reused
+            :class:`~rcnmp_opt.running.ray_backend.RayEvaluator` of ``workers`` actors for this
+            run, joining the connected Ray or starting a local one; needs the ``ray`` extra),
+            or a :class:`PopulationBackend` object such as a ``RayEvaluator`` you made (reused
             across runs; you close it). ``backend="ray"`` builds each actor's environment from
             the id, as ``workers`` does.
         resume: continue the run in ``out`` from its checkpoint (a fresh run if it has none);
             without ``settings``, the run's own; with them, they must match.
         env_kwargs: keyword arguments of ``gym.make`` (with an id only).
         settings: config overrides when ``optimizer`` is a name.
+        preset: a preset of the algorithm's config when ``optimizer`` is a name.
         reset_seed: ``"run"`` (every rollout resets with the run seed: one fixed task) or
             ``"candidate"`` (a seed per candidate from :func:`candidate_seed`).
 
@@ -429,10 +342,7 @@ def optimize(
     """
     if not isinstance(budget, (int, np.integer)) or isinstance(budget, bool) or budget < 1:
         raise ValueError(f"budget must be a positive integer (rollouts), got {budget!r}")
-    if workers is not None and (
-        not isinstance(workers, (int, np.integer)) or isinstance(workers, bool) or workers < 1
-    ):
-        raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
+    _check_int(workers, "workers", optional=True)
     remote: PopulationBackend | None = None
     if isinstance(backend, str):
         if backend not in ("process", "ray"):
@@ -454,21 +364,15 @@ def optimize(
         from rcnmp_opt.running.ray_backend import RayEvaluator
 
         remote = RayEvaluator(num_actors=workers)  # starts nothing until the first generation
-    if settings and not isinstance(optimizer, str):
-        raise ValueError("settings apply when the optimizer is given by name")
+    if (settings or preset) and not isinstance(optimizer, str):
+        raise ValueError("settings and preset apply when the optimizer is given by name")
     cbs = _callbacks(callbacks)
     out_dir = None if out is None else Path(out)
     ckpt_state = None
     if out_dir is not None:
-        if resume and (out_dir / CHECKPOINT_FILE).is_file():
-            ckpt_state = checkpoint.load(out_dir / CHECKPOINT_FILE)
-            if not isinstance(ckpt_state, dict) or ckpt_state.get("format") != RUN_FORMAT:
-                raise checkpoint.CheckpointError(
-                    f"{out_dir / CHECKPOINT_FILE} is not a run checkpoint ({RUN_FORMAT})"
-                )
-        elif not resume and any(
-            (out_dir / f).exists() for f in (HISTORY_FILE, CHECKPOINT_FILE, CONFIG_FILE)
-        ):
+        if resume and (out_dir / rundir.CHECKPOINT_FILE).is_file():
+            ckpt_state = rundir.load_checkpoint(out_dir)
+        elif not resume and rundir.holds_run(out_dir):
             raise FileExistsError(
                 f"{out_dir} already holds a run; resume it (resume=True, or --resume) or "
                 "choose another folder"
@@ -477,6 +381,20 @@ def optimize(
     env_obj, env_id, kwargs, owns_env = _resolve_env(env, env_kwargs)
     evaluator: Evaluator | None = None
     try:
+        n_workers = 1 if remote is not None else int(workers or 1)
+        spec = None
+        if executor is not None or n_workers > 1 or remote is not None:
+            if env_id is None:
+                raise ValueError(
+                    "parallel evaluation builds one environment per worker from an id: pass an "
+                    "environment id (or one made with gym.make)"
+                )
+            key = f"{os.getpid()}-{id(env_obj)}-{time.time_ns()}"
+            # an object is rebuilt from its spec, entry point included (an id may need a module)
+            make = env if isinstance(env, str) else env_obj.spec
+            spec = EnvSpec(key, make, kwargs if isinstance(env, str) else {})
+        evaluator = Evaluator(env_obj, spec, executor, n_workers, remote, owns_remote)
+        evaluator.start()  # workers build their environments while the optimizer is made
         if seed is None and ckpt_state is not None:
             seed = int(ckpt_state["runner"]["seed"])
         if seed is None and isinstance(optimizer, BaseOptimizer) and optimizer.seed is not None:
@@ -487,9 +405,10 @@ def optimize(
         if isinstance(optimizer, str):
             from rcnmp_opt.algorithms import make_optimizer
 
-            if not settings and ckpt_state is not None:  # resume: the run's own settings
+            if ckpt_state is not None and not settings and not preset:  # the run's own
                 settings = ckpt_state["config"].get("overrides") or {}
-            opt = make_optimizer(optimizer, env_obj, seed=seed, settings=settings)
+                preset = ckpt_state["config"].get("preset")
+            opt = make_optimizer(optimizer, env_obj, seed=seed, settings=settings, preset=preset)
         elif isinstance(optimizer, BaseOptimizer):
             opt = optimizer
         else:
@@ -497,12 +416,13 @@ def optimize(
                 f"optimizer must be a BaseOptimizer or an algorithm name, got {optimizer!r}"
             )
         config = {
-            "format": RUN_FORMAT,
+            "format": rundir.RUN_FORMAT,
             "algorithm": opt.algorithm,
-            "settings": _jsonable(opt.config.to_dict()),
-            "overrides": _jsonable(dict(settings or {})),
-            "env": {"id": env_id, "kwargs": _jsonable(kwargs)},
-            "package_version": checkpoint.package_version(),
+            "settings": rundir.jsonable(opt.config.to_dict()),
+            "overrides": rundir.jsonable(dict(settings or {})),
+            "preset": preset,
+            "env": {"id": env_id, "kwargs": rundir.jsonable(kwargs)},
+            "package_version": package_version(),
             "seed": seed,
             "optimizer_seed": opt.seed,
             "budget": int(budget),
@@ -515,25 +435,11 @@ def optimize(
             _check_same_run(ckpt_state["config"], config, out_dir)
             notes = run.restore(ckpt_state)
         elif out_dir is not None:
-            run.start_files()
+            out_dir.mkdir(parents=True, exist_ok=True)
+            rundir.write_history(out_dir, [])
         if out_dir is not None:
-            checkpoint.atomic_write_bytes(
-                out_dir / CONFIG_FILE, (json.dumps(config, indent=2) + "\n").encode()
-            )
-        n_workers = 1 if remote is not None else int(workers or 1)
-        spec = None
-        if executor is not None or n_workers > 1 or remote is not None:
-            if env_id is None:
-                raise ValueError(
-                    "parallel evaluation builds one environment per worker from an id: pass an "
-                    "environment id (or one made with gym.make)"
-                )
-            key = f"{os.getpid()}-{id(run)}-{time.time_ns()}"
-            if isinstance(env, str):
-                spec = EnvSpec(key, env, kwargs)
-            else:  # rebuilt from its spec, entry point included (an id may need a module import)
-                spec = EnvSpec(key, env_obj.spec, {})
-        evaluator = Evaluator(env_obj, spec, executor, n_workers, remote, owns_remote)
+            rundir.write_config(out_dir, config)
+        cbs = [*opt.run_callbacks(), *cbs]
         _call(cbs, "on_start", run.start_info(notes))
         stop = run.loop(evaluator, cbs, reset_seed)
         result = run.result(stop, notes, resumed=ckpt_state is not None)
@@ -565,11 +471,6 @@ class _Run:
         self._t0 = time.perf_counter()
 
     # -- files ----------------------------------------------------------------------------------
-    def start_files(self) -> None:
-        assert self.out is not None
-        self.out.mkdir(parents=True, exist_ok=True)
-        checkpoint.atomic_write_bytes(self.out / HISTORY_FILE, b"")
-
     def restore(self, state: dict[str, Any]) -> list[str]:
         """Load a checkpoint; make ``history.jsonl`` hold exactly its rows; say what was done."""
         assert self.out is not None
@@ -585,24 +486,23 @@ class _Run:
         self.failures = [CandidateFailure(int(g), int(c), str(e)) for g, c, e in r["failures"]]
         self.wall_offset = float(r["wall_time"])
         notes = [f"resumed from the checkpoint after generation {self.generation - 1}"]
-        for stale in sorted(self.out.glob(".*.tmp")):  # a write the crash interrupted
-            stale.unlink()
-            notes.append(f"removed {stale.name}, a file write interrupted by the crash")
-        path = self.out / HISTORY_FILE
+        for name in rundir.remove_temporaries(self.out):
+            notes.append(f"removed {name}, a file write interrupted by the crash")
+        path = self.out / rundir.HISTORY_FILE
         rows, torn = read_history(path) if path.is_file() else ([], None)
         if torn is not None:
-            notes.append(f"dropped a torn last line of {HISTORY_FILE}: {torn[:60]!r}")
+            notes.append(f"dropped a torn last line of {rundir.HISTORY_FILE}: {torn[:60]!r}")
         k = len(self.history)
         if len(rows) > k:
             notes.append(
-                f"dropped {len(rows) - k} row(s) of {HISTORY_FILE} written after the checkpoint"
+                f"dropped {len(rows) - k} row(s) of {rundir.HISTORY_FILE} written after the "
+                "checkpoint"
             )
         elif len(rows) < k:
-            notes.append(f"restored {k - len(rows)} missing row(s) of {HISTORY_FILE}")
-        body = b"".join((json.dumps(row) + "\n").encode() for row in self.history)
-        checkpoint.atomic_write_bytes(path, body)
+            notes.append(f"restored {k - len(rows)} missing row(s) of {rundir.HISTORY_FILE}")
+        rundir.write_history(self.out, self.history)
         if self.best_trajectory is not None:
-            _save_array(self.out / BEST_FILE, self.best_trajectory)
+            rundir.save_best(self.out, self.best_trajectory)
         return notes
 
     def _checkpoint(self) -> None:
@@ -618,13 +518,8 @@ class _Run:
             "failures": [list(f) for f in self.failures],
             "wall_time": self._elapsed(),
         }
-        state = {
-            "format": RUN_FORMAT,
-            "config": self.config,
-            "runner": runner,
-            "optimizer": self.opt.state_dict(),
-        }
-        checkpoint.save(state, self.out / CHECKPOINT_FILE)
+        state = {"config": self.config, "runner": runner, "optimizer": self.opt.state_dict()}
+        rundir.save_checkpoint(self.out, state)
 
     def _elapsed(self) -> float:
         return self.wall_offset + time.perf_counter() - self._t0
@@ -651,11 +546,13 @@ class _Run:
                 for c in candidates
             ]
             outcomes = evaluate(candidates, seeds)
-            event = self._record(candidates, outcomes)
+            event = self._record(candidates, outcomes, cbs)
             if any(r is False for r in _call(cbs, "on_generation", event)):
                 return {"callback": True}
 
-    def _record(self, candidates: list[Candidate], outcomes: list[Outcome]) -> GenerationEvent:
+    def _record(
+        self, candidates: list[Candidate], outcomes: list[Outcome], cbs: list[Any]
+    ) -> GenerationEvent:
         failed = np.array([o.error is not None for o in outcomes], dtype=bool)
         rewards = np.array([o.reward for o in outcomes], dtype=np.float64)
         infos = [o.info if o.error is None else {"error": o.error} for o in outcomes]
@@ -674,10 +571,10 @@ class _Run:
             if o.success and self.first_success is None:
                 self.first_success = self.evaluations
         ok = rewards[~failed]
-        row = {
+        row: dict[str, Any] = {
             "generation": self.generation,
             "evaluations": self.evaluations,
-            "best_reward": _json_value(self.best_reward),
+            "best_reward": rundir.finite_or_none(self.best_reward),
             "mean_reward": float(ok.mean()) if ok.size else None,
             "success_rate": float(np.mean([o.success for o in outcomes])),
             "wall_time": round(self._elapsed(), 4),
@@ -685,16 +582,26 @@ class _Run:
             "first_success": self.first_success,
             "failed": int(failed.sum()),
             "failed_ids": [f.candidate_id for f in failures],
-            "fidelity": _fidelity(self.opt),
+            "fidelity": None,
         }
+        for columns in _call(cbs, "history_columns", self.opt):
+            row.update(columns or {})
         self.history.append(row)
         if self.out is not None:
             # Order matters for resume: the row first, the checkpoint last (a row past the
             # checkpoint is dropped and recomputed on resume, identically).
-            _append_line(self.out / HISTORY_FILE, row)
+            rundir.append_history(self.out, row)
             if self.best_trajectory is not None:
-                _save_array(self.out / BEST_FILE, self.best_trajectory)
-            _save_population(self.out / POPULATION_FILE, self.generation, candidates, outcomes)
+                rundir.save_best(self.out, self.best_trajectory)
+            rundir.save_population(
+                self.out,
+                self.generation,
+                candidates,
+                rewards,
+                [o.info for o in outcomes],
+                failed,
+                np.array([o.success for o in outcomes], dtype=bool),
+            )
         self.generation += 1
         if self.out is not None:
             self._checkpoint()

@@ -1,0 +1,108 @@
+"""The sweep module: jobs, reuse by job and code, resume, parallel runs, errors per job."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from rcnmp_opt.running import rundir
+from rcnmp_opt.running.runner import optimize
+from rcnmp_opt.running.sweep import Job, code_version, run_sweep
+
+ENV = "rcnmp/BottlePassing2D-v0"
+
+
+def _rows(folder: Path) -> list[dict]:
+    rows, _ = rundir.read_history(folder / rundir.HISTORY_FILE)
+    return [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]
+
+
+def _jobs(root: Path, budget: int = 40) -> list[Job]:
+    return [
+        Job(ENV, algo, seed, budget, str(root / algo / f"seed{seed}"), label=algo.upper())
+        for algo in ("cmaes", "reps")
+        for seed in (0, 1)
+    ]
+
+
+def test_a_sweep_runs_every_job_as_optimize_would_in_parallel_or_not(tmp_path: Path) -> None:
+    seen: list[tuple[str, int, int]] = []
+    here = run_sweep(_jobs(tmp_path / "a"), on_done=lambda r, k, n: seen.append((r.job.algo, k, n)))
+    pool = run_sweep(_jobs(tmp_path / "b"), parallel=2)
+    assert [r.job for r in here] == _jobs(tmp_path / "a")  # job order, whatever finished first
+    assert all(r.ok and not r.reused and r.evaluations == 40 for r in here + pool)
+    assert [k for _, k, _ in seen] == [1, 2, 3, 4] and {n for *_, n in seen} == {4}
+    for a, b in zip(here, pool, strict=True):
+        direct = optimize(ENV, a.job.algo, budget=40, seed=a.job.seed)
+        assert _rows(Path(a.job.out)) == _rows(Path(b.job.out))
+        assert _rows(Path(a.job.out)) == [
+            {k: v for k, v in r.items() if k != "wall_time"} for r in direct.history
+        ]
+        assert a.best_reward == b.best_reward == direct.best_reward
+    meta = json.loads((Path(here[0].job.out) / rundir.JOB_FILE).read_text())
+    assert meta == {"job": here[0].job.identity(), "code": code_version(), "finished": True}
+
+
+def test_refresh_reuses_same_jobs_resumes_unfinished_ones_and_reruns_stale_ones(
+    tmp_path: Path,
+) -> None:
+    jobs = _jobs(tmp_path)
+    first = run_sweep(jobs)
+    again = run_sweep(jobs)
+    assert all(r.reused for r in again) and [r.best_reward for r in again] == [
+        r.best_reward for r in first
+    ]
+    # a stale run (another setting) is deleted and rerun; its label alone is not a change
+    changed = [jobs[0].__class__(**{**jobs[0].__dict__, "settings": {"sigma0": 0.3}})]
+    relabelled = [jobs[1].__class__(**{**jobs[1].__dict__, "label": "other"})]
+    out = run_sweep(changed + relabelled)
+    assert not out[0].reused and out[1].reused
+    assert json.loads((Path(jobs[0].out) / "config.json").read_text())["settings"]["sigma0"] == 0.3
+    # another code version: rerun unless check_code=False
+    meta_path = Path(jobs[2].out) / rundir.JOB_FILE
+    meta = json.loads(meta_path.read_text())
+    meta_path.write_text(json.dumps({**meta, "code": "0000"}))
+    assert run_sweep([jobs[2]], check_code=False)[0].reused
+    assert not run_sweep([jobs[2]])[0].reused
+    # an unfinished run (killed: no "finished") is resumed, not restarted
+    cm = jobs[1]  # CMA-ES, 20 a generation: 40 then 60 rollouts is the 60-rollout run
+    meta = json.loads((Path(cm.out) / rundir.JOB_FILE).read_text())
+    (Path(cm.out) / rundir.JOB_FILE).write_text(json.dumps({**meta, "finished": False}))
+    longer = cm.__class__(**{**cm.__dict__, "budget": 60})
+    res = run_sweep([longer], existing="resume")[0]
+    assert res.ok and res.evaluations == 60 and not res.reused
+    direct = optimize(ENV, "cmaes", budget=60, seed=1)
+    assert _rows(Path(cm.out)) == [
+        {k: v for k, v in r.items() if k != "wall_time"} for r in direct.history
+    ]
+
+
+def test_refuse_raises_before_anything_runs_and_errors_stay_with_their_job(
+    tmp_path: Path,
+) -> None:
+    jobs = _jobs(tmp_path)
+    run_sweep(jobs[:1])
+    with pytest.raises(FileExistsError, match="already hold a run"):
+        run_sweep(jobs, existing="refuse")
+    assert not Path(jobs[1].out).exists()
+    bad = Job(ENV, "cmaes", 0, 40, str(tmp_path / "bad"), settings={"no_such_setting": 1})
+    results = run_sweep([bad, jobs[1]])
+    assert not results[0].ok and "no_such_setting" in results[0].error
+    assert results[1].ok and results[1].evaluations == 40
+    with pytest.raises(ValueError, match="same run folder"):
+        run_sweep([jobs[1], jobs[1]])
+
+
+def test_a_job_can_stop_at_its_first_success_and_name_a_preset(tmp_path: Path) -> None:
+    job = Job(ENV, "cmaes", 0, 400, str(tmp_path / "s"), stop_at_success=True)
+    res = run_sweep([job])[0]
+    assert res.first_success is not None and res.evaluations < 400
+    assert res.evaluations == -(-res.first_success // 20) * 20  # the generation of the success
+    assert run_sweep([job])[0].reused  # a run stopped at its success is finished
+    tiny = dict(train_steps_first=5, train_steps=5, encoder_layers=[8], decoder_layers=[8])
+    paper = Job(ENV, "rcnmp", 0, 40, str(tmp_path / "p"), preset="paper", settings=tiny)
+    run_sweep([paper])
+    config = json.loads((tmp_path / "p" / "config.json").read_text())
+    assert config["preset"] == "paper" and config["settings"]["population"]["latents"] == "prior"
