@@ -38,6 +38,7 @@ test-all: $(STAMP) sysdeps
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src envs baselines tests benchmarks
 	$(VENV)/bin/ruff format --check src envs baselines tests benchmarks
+	$(VENV)/bin/mypy
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_optimizer.py

@@ -72,7 +72,7 @@ class CMAESConfig(BaseConfig):
     """
 
     population_size: int = 20
-    """pycma's ``popsize`` (lambda); 20 as in the measurements of DESIGN.md section 7."""
+    """Candidates per generation: pycma's ``popsize`` (lambda)."""
     n_basis: int = 10
     """RBF basis functions per task-space dimension (>= 2)."""
     sigma0: float = 0.1

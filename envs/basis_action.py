@@ -19,7 +19,7 @@ class BasisAction(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     The reference trajectory is ``initial + RBFBasis(T, n_basis).offsets(scale * action)``,
     where ``initial`` is the wrapped environment's ``info["initial_trajectory"]`` of the
     latest ``reset`` (the straight line for the bottle task, zeros for via points). This is the
-    parameter space the REPS, CMA-ES and PPO baselines search (DESIGN 5).
+    parameter space the REPS, CMA-ES and PPO baselines search (``docs/architecture.md``).
 
     Args:
         env: an episodic trajectory environment with a ``(T, d)`` Box action space.

@@ -1,4 +1,4 @@
-"""BottlePassing2D: pass between two aligned bottles in the plane (DESIGN 2.2, paper IV.C)."""
+"""BottlePassing2D: pass between two aligned bottles in the plane (paper IV.C; ``docs/environments.md``)."""
 
 from __future__ import annotations
 

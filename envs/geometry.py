@@ -1,4 +1,4 @@
-"""Vectorized planar scoring of paths for the bottle-passing tasks (DESIGN 2.2, paper IV.C).
+"""Vectorized planar scoring of paths for the bottle-passing tasks (``docs/environments.md``, paper IV.C).
 
 A path is an array of shape ``(..., T, 2)``: ``T`` planar positions (metres) of the held bottle
 or end effector, joined by straight segments. Every function works on any batch shape ``...``
@@ -156,7 +156,7 @@ def bottle_reward_terms(
 
 
 def bottle_reward(n_down: ArrayLike, crossed: ArrayLike, length: ArrayLike) -> np.ndarray:
-    """``R = -2 * n_down - 4 * (1 - crossed) - 0.15 * length`` (paper eq. 4, DESIGN 2.2).
+    """``R = -2 * n_down - 4 * (1 - crossed) - 0.15 * length`` (paper eq. 4).
 
     Args:
         n_down: bottles knocked down, shape (...).

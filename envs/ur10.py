@@ -1,4 +1,4 @@
-"""BottlePassingUR10: the bottle-passing task with a simulated UR10 in MuJoCo (DESIGN 2.3).
+"""BottlePassingUR10: the bottle-passing task with a simulated UR10 in MuJoCo (paper IV.C; ``docs/environments.md``).
 
 The planar task of :mod:`rcnmp_opt.envs.bottle2d` (paper IV.C), executed physically: the PD
 controller plans the planar path, a UR10 carrying a bottle at its flange tracks it at a fixed
@@ -143,7 +143,7 @@ class BottlePassingUR10Env(BottlePassing2DEnv):
 
     Version history:
         - v0: first version (UR10 from UR's DH table, differential IK onto joint servos,
-          physical bottle criteria of DESIGN 2.3).
+          physical bottle criteria of ``docs/environments.md``).
     """
 
     metadata: ClassVar[dict[str, Any]] = {
@@ -479,7 +479,9 @@ class BottlePassingUR10Env(BottlePassing2DEnv):
             if self.render_mode == "human":
                 self._render("human")
             else:
-                self._frames.append(self._render("rgb_array"))
+                frame = self._render("rgb_array")
+                assert frame is not None  # rgb_array always returns one
+                self._frames.append(frame)
 
     def _render(self, mode: str) -> np.ndarray | None:
         assert self.mujoco_renderer is not None
@@ -519,7 +521,7 @@ class BottlePassingUR10Env(BottlePassing2DEnv):
         if self.mujoco_renderer is None:
             return None
         if self.render_mode == "rgb_array_list":
-            frames = self._frames or [self._render("rgb_array")]
+            frames = self._frames or [self._render("rgb_array")]  # type: ignore[list-item]
             self._frames = []
             return frames
         return self._render(str(self.render_mode))

@@ -1,4 +1,4 @@
-"""ViaPoints: pass a trajectory through randomly drawn via points (DESIGN 2.1, paper IV.B)."""
+"""ViaPoints: pass a trajectory through randomly drawn via points (paper IV.B; ``docs/environments.md``)."""
 
 from __future__ import annotations
 

@@ -146,7 +146,7 @@ def test_nll_weights_and_net_building_use_no_global_state():
 
 # ---------------------------------------------------------------------- paper IV.A
 def _iva_demonstrations() -> np.ndarray:
-    """The six demonstrations of RC-NMP paper IV.A (DESIGN 3), shape (6, 200, 1)."""
+    """The six demonstrations of RC-NMP paper IV.A, shape (6, 200, 1)."""
     x = np.linspace(-0.5, 0.5, 200)
     so = [(0.65, -0.456), (0.45, -0.478), (0.35, -0.4102)]
     so += [(-s, -o) for s, o in so]

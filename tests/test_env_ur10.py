@@ -1,4 +1,4 @@
-"""BottlePassingUR10 (DESIGN 2.3): the model, the physical outcomes, tracking, rendering, safety."""
+"""BottlePassingUR10 (docs/environments.md): the model, the physical outcomes, tracking, rendering, safety."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The ask/tell contract of DESIGN section 5, once for every optimizer of the package.
+"""The ask/tell contract (docs/architecture.md), once for every optimizer of the package.
 
 Each optimizer gets a tiny configuration and a cheap objective; the tests check determinism,
 exact continuation after ``state_dict`` / ``save`` round trips (between generations and with

@@ -1,4 +1,4 @@
-"""RC-NMP+ (issue 8): each new option changes what it claims, the published presets, and the
+"""RC-NMP+ (docs/method.md): each new option changes what it claims, the published presets, and the
 conditional-fidelity diagnostic. Tiny networks, fixed seeds."""
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 <!--
   rcnmp/BottlePassingUR10-v0: a UR10 arm passing a held bottle between two standing bottles
-  (RC-NMP paper IV.C; DESIGN 2.3). The project's own model; nothing here is downloaded.
+  (RC-NMP paper IV.C; docs/environments.md). The project's own model; nothing here is downloaded.
 
   Kinematics and inertia: Universal Robots, "DH parameters for calculations of kinematics and
   dynamics" (UR support article, universal-robots.com/articles/ur/application-installation/

@@ -308,12 +308,12 @@ class BaseConfig:
             if name in groups and _is_group(value):  # a whole group
                 top[name] = value
             elif name in groups and isinstance(value, Mapping):  # config.json, checkpoints
-                group = type(getattr(start, name))
-                names = {f.name for f in dataclasses.fields(group)}
+                group_class = type(getattr(start, name))
+                names = {f.name for f in dataclasses.fields(group_class)}
                 for key, v in value.items():
                     if key not in names:
                         raise TypeError(
-                            f"{group.__name__} has no setting {key!r}; known: "
+                            f"{group_class.__name__} has no setting {key!r}; known: "
                             f"{', '.join(sorted(names))}"
                         )
                     nested.setdefault(name, {})[key] = v
@@ -326,7 +326,7 @@ class BaseConfig:
         for group, changes in nested.items():
             current = top.get(group, getattr(start, group))
             top[group] = dataclasses.replace(current, **changes)
-        return dataclasses.replace(start, **top)
+        return dataclasses.replace(start, **top)  # type: ignore[type-var]
 
     def replace(self, **changes: Any) -> Any:
         """A copy with ``changes`` (flat names, dotted paths or groups)."""

@@ -1,6 +1,6 @@
 """Conditional fidelity of a trained RC-NMP: does the reward condition steer the decoder?
 
-DESIGN section 7 diagnosed the published method's weak point: decoding at the best reward gave
+``docs/method.md`` describes the published method's weak point: decoding at the best reward gave
 trajectories far from the buffer's best ones, so the condition barely steered the model. This
 module measures that, per reward quantile of the replay buffer:
 

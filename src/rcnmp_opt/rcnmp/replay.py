@@ -1,6 +1,6 @@
 """The replay buffer of RC-NMP: every kept ``(trajectory, reward)`` pair (paper III, step I).
 
-Retention after each generation (DESIGN section 3): the last ``keep_last`` entries already in the
+Retention after each generation (paper III; ``docs/method.md``): the last ``keep_last`` entries already in the
 buffer stay, then the generation's best ``keep_best`` and ``keep_random`` others drawn at random
 are added (all of them when ``keep_random`` is None); the best entry ever seen is never dropped,
 nor, with ``keep_top = k``, the ``k`` best entries of the buffer (an elite archive: not in the

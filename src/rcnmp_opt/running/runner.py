@@ -378,23 +378,28 @@ def optimize(
                 "choose another folder"
             )
 
-    env_obj, env_id, kwargs, owns_env = _resolve_env(env, env_kwargs)
+    n_workers = 1 if remote is not None else int(workers or 1)
+    parallel = executor is not None or n_workers > 1 or remote is not None
     evaluator: Evaluator | None = None
+    env_obj, owns_env = None, False
     try:
-        n_workers = 1 if remote is not None else int(workers or 1)
-        spec = None
-        if executor is not None or n_workers > 1 or remote is not None:
-            if env_id is None:
-                raise ValueError(
-                    "parallel evaluation builds one environment per worker from an id: pass an "
-                    "environment id (or one made with gym.make)"
-                )
-            key = f"{os.getpid()}-{id(env_obj)}-{time.time_ns()}"
-            # an object is rebuilt from its spec, entry point included (an id may need a module)
-            make = env if isinstance(env, str) else env_obj.spec
-            spec = EnvSpec(key, make, kwargs if isinstance(env, str) else {})
-        evaluator = Evaluator(env_obj, spec, executor, n_workers, remote, owns_remote)
-        evaluator.start()  # workers build their environments while the optimizer is made
+        if parallel and isinstance(env, str):  # workers start now, while this process works
+            early = EnvSpec(_run_key(), env, dict(env_kwargs or {}))
+            evaluator = Evaluator(None, early, executor, n_workers, remote, owns_remote)
+            evaluator.start()
+        env_obj, env_id, kwargs, owns_env = _resolve_env(env, env_kwargs)
+        if evaluator is None:
+            spec: EnvSpec | None = None
+            if parallel:
+                if env_id is None:
+                    raise ValueError(
+                        "parallel evaluation builds one environment per worker from an id: pass "
+                        "an environment id (or one made with gym.make)"
+                    )
+                # an object is rebuilt from its spec, entry point included
+                spec = EnvSpec(_run_key(), env_obj.spec, {})
+            evaluator = Evaluator(env_obj, spec, executor, n_workers, remote, owns_remote)
+            evaluator.start()
         if seed is None and ckpt_state is not None:
             seed = int(ckpt_state["runner"]["seed"])
         if seed is None and isinstance(optimizer, BaseOptimizer) and optimizer.seed is not None:
@@ -448,8 +453,13 @@ def optimize(
     finally:
         if evaluator is not None:
             evaluator.close()
-        if owns_env:
+        if owns_env and env_obj is not None:
             env_obj.close()
+
+
+def _run_key() -> str:
+    """Tells runs apart in a worker reused across runs."""
+    return f"{os.getpid()}-{time.time_ns()}"
 
 
 class _Run:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import importlib
 import json
 import secrets
 import shutil
@@ -120,13 +121,10 @@ class JobResult:
 def code_version() -> str:
     """A hash of the package's source (``rcnmp_opt``, its environments and baselines, their
     assets): what a run's results depend on besides its job."""
-    import rcnmp_opt
-
-    root = Path(rcnmp_opt.__file__).resolve().parent
-    roots = {root}
-    for sub in ("envs", "baselines"):  # installed beside the package or mapped from the tree
-        mod = __import__(f"rcnmp_opt.{sub}", fromlist=["__file__"])
-        roots.add(Path(mod.__file__).resolve().parent)
+    roots = {  # envs/ and baselines/ may lie apart from the package (an editable install)
+        Path(str(importlib.import_module(name).__file__)).resolve().parent
+        for name in ("rcnmp_opt", "rcnmp_opt.envs", "rcnmp_opt.baselines")
+    }
     files = sorted(
         {f for r in roots for f in r.rglob("*") if f.suffix in (".py", ".xml") and f.is_file()}
     )
