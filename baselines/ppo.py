@@ -1,8 +1,9 @@
 """PPO (Schulman et al. 2017) from Stable-Baselines3 on the RBF parameter space, as ask/tell.
 
-Not in the RC-NMP paper: what a practitioner would pick instead (``docs/architecture.md``). The action is the
-``BasisAction`` parameter vector (:class:`rcnmp_opt.envs.BasisAction`): ``d * n_basis`` weights
-in ``[-1, 1]`` of the shared :class:`rcnmp_opt.core.basis.RBFBasis`, scaled by ``action_scale``
+Not in the RC-NMP paper: what a practitioner would pick instead (``docs/architecture.md``). The
+action is the ``BasisAction`` parameter vector (:class:`rcnmp_opt.envs.BasisAction`): ``d *
+n_basis`` weights in ``[-1, 1]`` of the shared :class:`rcnmp_opt.core.basis.RBFBasis`, scaled by
+``action_scale``
 (trajectory units per unit of action) and added to the first initial trajectory. One rollout is a
 one-step episode whose observation is the task context, a constant: ``env.reset(seed)``'s
 observation when built with :meth:`PPO.from_env`, else ``config.observation`` (default: one zero,

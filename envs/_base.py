@@ -1,4 +1,4 @@
-"""The episodic trajectory environment contract shared by every ``rcnmp/...`` task (``docs/environments.md``).
+"""The episodic trajectory environment contract of every ``rcnmp/...`` task (docs/environments.md).
 
 One episode is one trajectory: :meth:`EpisodicTrajectoryEnv.step` takes the whole reference
 trajectory, shape ``(T, d)`` (``T`` positions evenly spaced in normalized time ``t in [0, 1]``,

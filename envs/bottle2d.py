@@ -1,4 +1,7 @@
-"""BottlePassing2D: pass between two aligned bottles in the plane (paper IV.C; ``docs/environments.md``)."""
+"""BottlePassing2D: pass between two aligned bottles in the plane (paper IV.C).
+
+The task's facts: ``docs/environments.md``.
+"""
 
 from __future__ import annotations
 

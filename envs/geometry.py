@@ -1,4 +1,4 @@
-"""Vectorized planar scoring of paths for the bottle-passing tasks (``docs/environments.md``, paper IV.C).
+"""Vectorized planar scoring of paths for the bottle-passing tasks (paper IV.C).
 
 A path is an array of shape ``(..., T, 2)``: ``T`` planar positions (metres) of the held bottle
 or end effector, joined by straight segments. Every function works on any batch shape ``...``

@@ -1,4 +1,4 @@
-"""BottlePassingUR10: the bottle-passing task with a simulated UR10 in MuJoCo (paper IV.C; ``docs/environments.md``).
+"""BottlePassingUR10: the bottle-passing task with a simulated UR10 in MuJoCo (paper IV.C).
 
 The planar task of :mod:`rcnmp_opt.envs.bottle2d` (paper IV.C), executed physically: the PD
 controller plans the planar path, a UR10 carrying a bottle at its flange tracks it at a fixed

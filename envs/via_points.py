@@ -1,4 +1,7 @@
-"""ViaPoints: pass a trajectory through randomly drawn via points (paper IV.B; ``docs/environments.md``)."""
+"""ViaPoints: pass a trajectory through randomly drawn via points (paper IV.B).
+
+The task's facts: ``docs/environments.md``.
+"""
 
 from __future__ import annotations
 

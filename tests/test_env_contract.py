@@ -1,4 +1,4 @@
-"""The episodic environment contract (docs/environments.md), checked for every registered ``rcnmp/...`` id.
+"""The episodic environment contract (docs/environments.md), checked for every ``rcnmp/...`` id.
 
 Stable-Baselines3's checker emits two advisory warnings for the raw ``(T, d)`` float64 action
 box (not normalized to [-1, 1]; not float32) and nothing else: the 2-D action shape itself is

@@ -1,4 +1,4 @@
-"""BottlePassingUR10 (docs/environments.md): the model, the physical outcomes, tracking, rendering, safety."""
+"""BottlePassingUR10 (docs/environments.md): model, physical outcomes, tracking, rendering."""
 
 from __future__ import annotations
 

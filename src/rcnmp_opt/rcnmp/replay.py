@@ -1,10 +1,11 @@
 """The replay buffer of RC-NMP: every kept ``(trajectory, reward)`` pair (paper III, step I).
 
-Retention after each generation (paper III; ``docs/method.md``): the last ``keep_last`` entries already in the
-buffer stay, then the generation's best ``keep_best`` and ``keep_random`` others drawn at random
-are added (all of them when ``keep_random`` is None); the best entry ever seen is never dropped,
+Retention after each generation (paper III; ``docs/method.md``): the last ``keep_last`` entries
+already in the buffer stay, then the generation's best ``keep_best`` and ``keep_random`` others
+drawn at random are added (all of them when ``keep_random`` is None); the best entry ever seen is
+never dropped,
 nor, with ``keep_top = k``, the ``k`` best entries of the buffer (an elite archive: not in the
-paper, see ``RCNMPConfig.replay_keep_elite``). The original settings: bottle task
+paper, see the ``replay_keep_elite`` setting). The original settings: bottle task
 ``keep_last=10, keep_best=1, keep_random=2``; via points
 ``keep_last=15`` and every new trajectory. ``capacity`` bounds the size whatever the policy.
 """
