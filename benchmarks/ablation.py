@@ -12,10 +12,18 @@ and, per change, the default with that change's fields set back to the published
 - ViaPoints, ``--tasks M`` tasks: task ``k`` is ``env.reset(seed=k)`` with ``n_points = 2 + k % 4``;
   error per point (``-best reward / n_points``) after 300 rollouts, mean and standard error.
 
-Writes ``summary.md``, ``summary.csv`` and ``runs.csv`` (one row per run) under ``--out`` and
-prints the table. Every finished run is appended to ``runs.jsonl`` at once, keyed by its
-variant's settings: a killed ablation rerun with the same command redoes only what is missing
-(``--fresh`` redoes everything).
+Every run is a :class:`rcnmp_opt.running.sweep.Job` of the package's sweep
+(:func:`rcnmp_opt.running.sweep.run_sweep`, through :func:`rcnmp_opt.optimize`): a variant's
+config as every setting by flat name (``RCNMPConfig.flat()``, algorithm ``rcnmp``) or CMA-ES
+(``cmaes``, defaults), into ``--out/runs/<variant>/<bottle|via>/seed<k>/`` (git-ignored). A run
+that equals an earlier variant's (a change the default does not use on that task) runs once, in
+that variant's folder. A finished run of the same job and package code (the sweep's
+``job.json``) is reused, an unfinished one resumed: a killed ablation rerun with the same command
+redoes only what is missing (``--keep``: reuse runs made by other package code; ``--fresh``:
+redo everything).
+
+Writes ``summary.md``, ``summary.csv`` and ``runs.csv`` (one row per run, read back from the run
+folders) under ``--out`` and prints the table.
 
     .venv/bin/python benchmarks/ablation.py --seeds 50 --tasks 40 --jobs 2   # full size
     .venv/bin/python benchmarks/ablation.py --seeds 10 --tasks 8 --jobs 2    # smaller
@@ -24,27 +32,19 @@ variant's settings: a killed ablation rerun with the same command redoes only wh
 from __future__ import annotations
 
 import argparse
-import csv
-import hashlib
 import json
 import math
-import os
 import platform
-import shlex
 import statistics
-import sys
-import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
+from _common import Job, command_line, run_jobs, slug, write_csv
 
-import rcnmp_opt  # noqa: F401  (registers the environments)
-from rcnmp_opt import RCNMPConfig, RCNMPOptimizer
-from rcnmp_opt.baselines import CMAES
+from rcnmp_opt import RCNMPConfig
 
+BOTTLE_ENV, VIA_ENV = "rcnmp/BottlePassing2D-v0", "rcnmp/ViaPoints-v0"
 BOTTLE_BUDGET, VIA_BUDGET = 400, 300
 DEFAULT = "RC-NMP+ (default)"
 
@@ -81,7 +81,7 @@ OPTIONS: dict[str, dict[str, Any]] = {
 
 
 def _without(improved: RCNMPConfig, paper: RCNMPConfig, fields: tuple[str, ...]) -> RCNMPConfig:
-    return improved.replace(**{f: getattr(paper, f) for f in fields})
+    return improved.replace(**{f: paper.get(f) for f in fields})
 
 
 def variants() -> dict[str, tuple[RCNMPConfig | None, RCNMPConfig | None]]:
@@ -113,81 +113,60 @@ def as_default(configs: dict[str, tuple[RCNMPConfig | None, RCNMPConfig | None]]
     }
 
 
-def _optimizer(env: gym.Env, seed: int, config: RCNMPConfig | None) -> Any:
-    if config is None:
-        return CMAES.from_env(env, seed=seed)
-    return RCNMPOptimizer.from_env(env, seed=seed, config=config)
+def make_job(
+    variant: str, config: RCNMPConfig | None, task: str, seed: int, out: Path, full_budget: bool
+) -> Job:
+    """The run of ``variant`` (its ``config``; None: CMA-ES) on ``task`` (``"bottle"``: seed
+    ``seed``, stopping at the first success unless ``full_budget``; ``"via"``: task ``seed``)."""
+    algo, settings = ("cmaes", {}) if config is None else ("rcnmp", config.flat())
+    bottle = task == "bottle"
+    return Job(
+        BOTTLE_ENV if bottle else VIA_ENV,
+        algo,
+        seed,
+        BOTTLE_BUDGET if bottle else VIA_BUDGET,
+        str(out / "runs" / slug(variant) / task / f"seed{seed}"),
+        env_kwargs={} if bottle else {"n_points": 2 + seed % 4},
+        settings=settings,
+        stop_at_success=bottle and not full_budget,
+        label=variant,
+    )
 
 
-def run_bottle(config: RCNMPConfig | None, seed: int, full_budget: bool = False) -> dict[str, Any]:
-    env = gym.make("rcnmp/BottlePassing2D-v0")
-    opt = _optimizer(env, seed, config)
-    told, first, best = 0, None, -math.inf
-    start = time.perf_counter()
-    while told < BOTTLE_BUDGET and (full_budget or first is None):
-        cands = opt.ask(min(opt.config.population_size, BOTTLE_BUDGET - told))
-        rewards, info = env.unwrapped.score(np.stack([c.trajectory for c in cands]))
-        opt.tell(cands, rewards.tolist())
-        hits = np.flatnonzero(info["success"])
-        if first is None and len(hits):
-            first = told + int(hits[0]) + 1
-        told += len(cands)
-        best = max(best, float(rewards.max()))
+def run_row(variant: str, run: dict[str, Any], full_budget: bool) -> dict[str, Any]:
+    """The ``runs.csv`` row of a run (a row of :func:`_common.run_jobs`) of ``variant``."""
+    n_points = run["env_kwargs"].get("n_points")
+    if n_points is None:  # bottle
+        return {
+            "variant": variant,
+            "task": "bottle",
+            "seed": run["seed"],
+            "success": run["first_success"] is not None,
+            "first_success": run["first_success"],
+            "best_reward": run["best_reward"] if full_budget else None,
+            "error_per_point": None,
+            "seconds": run["seconds"],
+        }
     return {
-        "task": "bottle",
-        "seed": seed,
-        "success": first is not None,
-        "first_success": first,
-        "best_reward": best if full_budget else None,
-        "error_per_point": None,
-        "seconds": time.perf_counter() - start,
-    }
-
-
-def run_via(config: RCNMPConfig | None, task: int) -> dict[str, Any]:
-    n_points = 2 + task % 4
-    env = gym.make("rcnmp/ViaPoints-v0", n_points=n_points)
-    opt = _optimizer(env, task, config)  # from_env resets with seed=task
-    told, best = 0, -math.inf
-    start = time.perf_counter()
-    while told < VIA_BUDGET:
-        cands = opt.ask(min(opt.config.population_size, VIA_BUDGET - told))
-        rewards = []
-        for c in cands:
-            env.reset(seed=task)
-            rewards.append(float(env.step(c.trajectory)[1]))
-        opt.tell(cands, rewards)
-        told += len(cands)
-        best = max(best, max(rewards))
-    return {
+        "variant": variant,
         "task": f"via{n_points}",
-        "seed": task,
+        "seed": run["seed"],
         "success": None,
         "first_success": None,
-        "best_reward": best,
-        "error_per_point": -best / n_points,
-        "seconds": time.perf_counter() - start,
+        "best_reward": run["best_reward"],
+        "error_per_point": -run["best_reward"] / n_points,
+        "seconds": run["seconds"],
     }
 
 
-Job = tuple[str, str, "RCNMPConfig | None", int, bool]
-
-
-def _job(args: Job) -> dict[str, Any]:
-    variant, kind, config, seed, full_budget = args
-    if kind == "bottle":
-        row = run_bottle(config, seed, full_budget)
-    else:
-        row = run_via(config, seed)
-    return {"variant": variant, "key": job_key(args), **row}
-
-
-def job_key(job: Job) -> str:
-    """What a run's result depends on: its task, seed, budget rule and settings (not its name)."""
-    _, kind, config, seed, full_budget = job
-    settings = "CMA-ES" if config is None else json.dumps(config.to_dict(), sort_keys=True)
-    text = f"{kind}|{seed}|{full_budget and kind == 'bottle'}|{settings}"
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+def _describe(run: dict[str, Any]) -> str:
+    n_points = run["env_kwargs"].get("n_points")
+    if n_points is None:
+        fs = run["first_success"]
+        result = "no success" if fs is None else f"first success after {fs}"
+        return f"{run['key']} bottle seed {run['seed']}: {result}"
+    error = -run["best_reward"] / n_points
+    return f"{run['key']} via{n_points} seed {run['seed']}: error per point {error:.4f}"
 
 
 def _median_first(rows: list[dict[str, Any]]) -> float:
@@ -290,6 +269,11 @@ def main(argv: list[str] | None = None) -> None:
         "--full-budget", action="store_true", help="bottle runs spend 400 rollouts after success"
     )
     parser.add_argument("--fresh", action="store_true", help="rerun every run, reusing none")
+    parser.add_argument(
+        "--keep",
+        action="store_true",
+        help="reuse finished runs of the same job even if the package's code changed",
+    )
     parser.add_argument("--out", default="benchmarks/results/ablation")
     args = parser.parse_args(argv)
     all_variants = variants()
@@ -297,63 +281,37 @@ def main(argv: list[str] | None = None) -> None:
     unknown = sorted(set(names) - set(all_variants))
     if unknown:
         raise SystemExit(f"unknown variants {unknown}; known: {list(all_variants)}")
-    jobs: list[Job] = []
-    for name in names:
-        b_cfg, v_cfg = all_variants[name]
-        jobs += [(name, "bottle", b_cfg, s, args.full_budget) for s in range(args.seeds)]
-        jobs += [(name, "via", v_cfg, k, False) for k in range(args.tasks)]
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    log = out / "runs.jsonl"
-    if args.fresh:
-        log.unlink(missing_ok=True)
-    done: dict[str, dict[str, Any]] = {}
-    if log.exists():
-        for line in log.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:  # a line torn by a kill: that run is redone
-                continue
-            done[row["key"]] = row
-    todo = [j for j in jobs if job_key(j) not in done]
-    print(f"{len(jobs)} runs, {len(jobs) - len(todo)} already in {log}", flush=True)
-    start = time.perf_counter()
-    with open(log, "a") as f:
-
-        def record(row: dict[str, Any], i: int) -> None:
-            done[row["key"]] = row
-            f.write(json.dumps(row) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-            elapsed = time.perf_counter() - start
-            print(
-                f"[{i}/{len(todo)} {elapsed:6.0f} s] {row['variant']} {row['task']} "
-                f"seed {row['seed']}: {row['seconds']:.1f} s",
-                flush=True,
-            )
-
-        if args.jobs > 1:
-            with ProcessPoolExecutor(args.jobs) as pool:
-                futures = [pool.submit(_job, j) for j in todo]
-                for i, fut in enumerate(as_completed(futures), 1):
-                    record(fut.result(), i)
-        else:
-            for i, j in enumerate(todo, 1):
-                record(_job(j), i)
-    rows = [{**done[job_key(j)], "variant": j[0]} for j in jobs]
-    table = summarize(rows, names, as_default(all_variants))
-    with open(out / "runs.csv", "w", newline="") as f:
-        fields = [k for k in rows[0] if k != "key"]
-        writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows(rows)
-    with open(out / "summary.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(table[0]))
-        writer.writeheader()
-        writer.writerows(table)
-    command = shlex.join(
-        ["python", "benchmarks/ablation.py", *(sys.argv[1:] if argv is None else argv)]
+    planned = [
+        (name, make_job(name, config, task, seed, out, args.full_budget))
+        for name in names
+        for task, config, n in (
+            ("bottle", all_variants[name][0], args.seeds),
+            ("via", all_variants[name][1], args.tasks),
+        )
+        for seed in range(n)
+    ]
+    unique: dict[str, tuple[str, Job]] = {}  # job identity -> its first (variant, job)
+    for name, job in planned:
+        unique.setdefault(json.dumps(job.identity(), sort_keys=True), (name, job))
+    print(f"{len(planned)} runs, {len(unique)} distinct, under {out / 'runs'}", flush=True)
+    done = run_jobs(
+        list(unique.values()),
+        describe=_describe,
+        parallel=args.jobs,
+        keep=args.keep,
+        fresh_root=out / "runs" if args.fresh else None,
     )
+    by_identity = dict(zip(unique, done, strict=True))
+    rows = [
+        run_row(name, by_identity[json.dumps(job.identity(), sort_keys=True)], args.full_budget)
+        for name, job in planned
+    ]
+    table = summarize(rows, names, as_default(all_variants))
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(rows, out / "runs.csv", nan=None)
+    write_csv(table, out / "summary.csv", nan=None)
+    command = command_line("ablation.py", argv)
     text = markdown(table, command)
     (out / "summary.md").write_text(text)
     print(text)

@@ -81,8 +81,8 @@ def main() -> None:
     )
     print(
         f"setting: T={opt.horizon}, d={opt.dim}, population={c.population_size}, "
-        f"train_steps={c.train_steps} x batch {c.batch_size} x {c.n_targets} targets"
-        + (f", overrides {overrides}" if overrides else "")
+        f"train_steps={c.get('train_steps')} x batch {c.get('batch_size')} x "
+        f"{c.get('n_targets')} targets" + (f", overrides {overrides}" if overrides else "")
     )
     print(
         f"generation ask+tell (training included), {len(times)} generations: "
@@ -94,7 +94,9 @@ def main() -> None:
             f"defaults, alternating with it: median {ref_med:.3f} s; "
             f"ratio {med / ref_med:.2f}x the defaults' time"
         )
-    print(f"training throughput: {c.train_steps / med:.0f} steps/s (upper bound: ask included)")
+    print(
+        f"training throughput: {c.get('train_steps') / med:.0f} steps/s (upper bound: ask included)"
+    )
     last = fits[-1]
     print(
         f"final training loss: {last['loss']:.3f} (NLL per point {last['nll']:.3f}, "

@@ -69,7 +69,7 @@ def main() -> None:
     if hasattr(opt, "buffer"):
         print(
             f"replay buffer size at the end: {len(opt.buffer)} (capacity "
-            f"{opt.config.replay_capacity})"
+            f"{opt.config.get('replay_capacity')})"
         )
 
 

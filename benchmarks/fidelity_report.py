@@ -16,8 +16,10 @@ Writes ``summary.md``, ``summary.csv`` and ``fidelity.png`` under ``--out`` and 
 Distances are in trajectory units (metres here; the report prints centimetres).
 
 ``--variants a,b --seeds N`` first runs the named variants of ``benchmarks/ablation.py`` (their
-bottle configs) on BottlePassing2D for N seeds and 400 rollouts each through the runner, into
-``--out/runs/<variant>/seed<k>`` (finished runs are reused), and then reports each variant's
+bottle configs, every setting by flat name) on BottlePassing2D for N seeds and 400 rollouts
+each, as jobs of the package's sweep (:func:`rcnmp_opt.running.sweep.run_sweep`), into
+``--out/runs/<variant>/seed<k>`` (a finished run of the same job and package code, per the
+sweep's ``job.json``, is reused; ``--keep``: whatever the code), and then reports each variant's
 fidelity after the first success in ``--out/variants.md``.
 
     .venv/bin/python benchmarks/fidelity_report.py
@@ -31,15 +33,16 @@ from __future__ import annotations
 
 import argparse
 import csv
-import shlex
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _common import Job, command_line, figure, run_jobs, slug
+from ablation import BOTTLE_BUDGET, BOTTLE_ENV, variants
 
-from rcnmp_opt.running.results import fidelity_entry, find_runs, load_run
+from rcnmp_opt.running.results import fidelity_entry
+from rcnmp_opt.running.rundir import find_runs, load_run
 
 TARGET_CM = 2.0
 
@@ -92,12 +95,8 @@ def per_generation(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def plot(records: list[dict[str, Any]], table: list[dict[str, Any]], path: Path) -> None:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(7.0, 4.2), dpi=110, layout="constrained")
-    FigureCanvasAgg(fig)
-    ax = fig.subplots()
+    fig, axes = figure((7.0, 4.2), dpi=110)
+    ax = axes[0, 0]
     for run in sorted({r["run"] for r in records}):
         rs = [r for r in records if r["run"] == run]
         ax.plot(
@@ -133,41 +132,41 @@ def plot(records: list[dict[str, Any]], table: list[dict[str, Any]], path: Path)
     fig.savefig(path)
 
 
-def _slug(name: str) -> str:
-    return "".join(c if c.isalnum() else "-" for c in name.lower()).strip("-")
-
-
-def _run_variant(job: tuple[str, Any, int, str]) -> None:
-    import gymnasium as gym
-
-    from rcnmp_opt import RCNMPOptimizer
-    from rcnmp_opt.running.runner import optimize
-
-    _, config, seed, folder = job
-    env = gym.make("rcnmp/BottlePassing2D-v0")
-    opt = RCNMPOptimizer.from_env(env, seed=seed, config=config)
-    optimize(env, opt, budget=400, seed=seed, out=folder, resume=True)  # a finished run: reused
-
-
-def run_variants(names: list[str], seeds: int, jobs: int, out: Path) -> list[tuple[str, Path]]:
+def run_variants(
+    names: list[str], seeds: int, jobs: int, out: Path, keep: bool
+) -> list[tuple[str, Path]]:
     """Run the ablation's bottle configs of ``names`` for ``seeds`` seeds (reusing finished
     runs); return (variant, runs folder) pairs."""
-    sys.path.insert(0, str(Path(__file__).parent))
-    from ablation import variants
-
     known = variants()
-    unknown = [n for n in names if n not in known or known[n][0] is None]
+    configs = {n: c for n in names if n in known and (c := known[n][0]) is not None}
+    unknown = [n for n in names if n not in configs]
     if unknown:
         raise SystemExit(f"unknown or non-RC-NMP variants {unknown}; known: {list(known)}")
     work = [
-        (n, known[n][0], s, str(out / "runs" / _slug(n) / f"seed{s}"))
+        (
+            n,
+            Job(
+                BOTTLE_ENV,
+                "rcnmp",
+                s,
+                BOTTLE_BUDGET,
+                str(out / "runs" / slug(n) / f"seed{s}"),
+                settings=configs[n].flat(),
+                label=n,
+            ),
+        )
         for n in names
         for s in range(seeds)
     ]
-    with ProcessPoolExecutor(jobs) as pool:
-        for (n, _, s, _), _ in zip(work, pool.map(_run_variant, work), strict=True):
-            print(f"{n} seed {s}: done", flush=True)
-    return [(n, out / "runs" / _slug(n)) for n in names]
+    run_jobs(work, describe=_describe, parallel=jobs, keep=keep)
+    return [(n, out / "runs" / slug(n)) for n in names]
+
+
+def _describe(run: dict[str, Any]) -> str:
+    fs = run["first_success"]
+    return f"{run['key']} seed {run['seed']}: " + (
+        "no success" if fs is None else f"first success after {fs}"
+    )
 
 
 def variants_table(pairs: list[tuple[str, Path]], command: str) -> str:
@@ -205,15 +204,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variants", default="", help="ablation variants to run and compare")
     p.add_argument("--seeds", type=int, default=10, help="seeds per variant (with --variants)")
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel (with --variants)")
+    p.add_argument(
+        "--keep",
+        action="store_true",
+        help="with --variants: reuse finished runs of the same job even if the code changed",
+    )
     args = p.parse_args(argv)
     root, out = Path(args.runs), Path(args.out)
-    command = shlex.join(
-        ["python", "benchmarks/fidelity_report.py", *(sys.argv[1:] if argv is None else argv)]
-    )
+    command = command_line("fidelity_report.py", argv)
     if args.variants:
         names = [n.strip() for n in args.variants.split(",") if n.strip()]
         out.mkdir(parents=True, exist_ok=True)
-        text = variants_table(run_variants(names, args.seeds, args.jobs, out), command)
+        pairs = run_variants(names, args.seeds, args.jobs, out, args.keep)
+        text = variants_table(pairs, command)
         (out / "variants.md").write_text(text)
         print(text)
         return 0

@@ -30,7 +30,6 @@ import argparse
 import math
 import os
 import platform
-import shlex
 import statistics
 import sys
 import time
@@ -40,9 +39,7 @@ from typing import Any
 
 import numpy as np
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper_ivb import save_png
+from _common import command_line, figure, save_png
 
 SO = [(0.65, -0.456), (0.45, -0.478), (0.35, -0.4102), (-0.65, 0.456), (-0.45, 0.478)]
 SO += [(-0.35, 0.4102)]
@@ -112,21 +109,12 @@ def train_models(
 # ------------------------------------------------------------------------------- figures
 
 
-def _figure(n_cols: int, size: tuple[float, float]) -> tuple[Any, np.ndarray]:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(size[0] * n_cols, size[1]), dpi=100, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig, fig.subplots(1, n_cols, squeeze=False)[0]
-
-
 def plot_figure(
     demos: np.ndarray, samples: dict[str, np.ndarray], cnmp: Any, covs: dict[str, float], path: Path
 ) -> None:
     """The paper's Fig. 2: CNMP's one curve with its band, RC-NMP's samples; demos in colour."""
     t = np.linspace(0, 1, demos.shape[1])
-    fig, axes = _figure(len(MODELS), (4.3, 3.9))
+    fig, (axes,) = figure((4.3, 3.9), 1, len(MODELS))
     mean, std = cnmp.predict()
     for ax, name in zip(axes, MODELS, strict=True):
         for j, d in enumerate(demos):
@@ -158,7 +146,7 @@ def plot_coverage(
 ) -> None:
     """Coverage over time (20 samples) and mean coverage vs number of samples."""
     t = np.linspace(0, 1, len(band))
-    fig, (ax, ax_n) = _figure(2, (5.0, 3.9))
+    fig, ((ax, ax_n),) = figure((5.0, 3.9), 1, 2)
     colors = {"CNMP": "C3", "RC-NMP": "C0", "RC-NMP (paper preset)": "C2"}
     for name in MODELS:
         ax.plot(t, t_cov[name], color=colors[name], lw=2, label=f"{name}, {N_SAMPLES} samples")
@@ -212,7 +200,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if min(steps, seeds, draws) < 1:
         raise SystemExit("--train-steps, --seeds and --draws must be positive")
     torch.set_num_threads(args.threads)
-    command = shlex.join([Path(sys.executable).name, *sys.argv])
+    command = command_line()
     print(command)
     start = time.perf_counter()
 

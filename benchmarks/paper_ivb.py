@@ -2,13 +2,14 @@
 
 Tasks: ``rcnmp/ViaPoints-v0`` with ``n_points`` in 2, 3, 4, 5 and, per number of points, tasks
 ``k = 0, ..., tasks - 1``: task ``k`` is ``env.reset(seed=k)`` (the runner resets every rollout with
-the run seed, so the optimizer's seed is ``k`` too). Every method runs each task through
-:func:`rcnmp_opt.running.runner.optimize` for the rollout budget, with the registry's defaults
-(RC-NMP on ViaPoints picks :meth:`~rcnmp_opt.RCNMPConfig.via_points`) plus the method's switches:
+the run seed, so the optimizer's seed is ``k`` too). Every run is a
+:class:`rcnmp_opt.running.sweep.Job` of the sweep (:func:`rcnmp_opt.running.sweep.run_sweep`,
+which runs it through :func:`rcnmp_opt.optimize`) for the rollout budget, with the registry's
+defaults (RC-NMP on ViaPoints picks the ``via_points`` preset) plus the method's switches:
 
 - ``rcnmp``, ``rcnmp-no-crossover`` (``crossover=false``), ``rcnmp-no-mutation``
   (``mutation=false``): RC-NMP and the paper's two ablations;
-- ``rcnmp-paper``: the published method, preset :meth:`~rcnmp_opt.RCNMPConfig.via_points_paper`;
+- ``rcnmp-paper``: the published method, preset ``via_points_paper``;
 - ``acnmp``, ``reps``, ``dreps``, ``cmaes``, ``ppo``: the baselines, defaults.
 
 Error per point = ``-best_reward / n_points`` (the paper's measure: the sum of distances divided
@@ -21,11 +22,12 @@ by the number of points). Writes under ``--out`` (default ``benchmarks/results/i
 - ``fig4_left.png``: error per point vs rollouts over all tasks, mean with a standard-error band,
   every method (paper Fig. 4 left);
 - ``fig4_right.png``: RC-NMP per number of points (paper Fig. 4 right);
-- ``runs/<method>/n<points>/task<k>/``: the run folders (git-ignored). A finished run made with
-  the current settings and the current package code (a hash of its source, kept in the run's
-  ``method.json``) is reused, an unfinished one resumed, a stale one rerun: rerunning the command
-  after a change of the defaults or of an algorithm reruns what changed (``--keep``: compare the
-  settings only; ``--fresh``: rerun everything).
+- ``runs/<method>/n<points>/task<k>/``: the run folders (git-ignored). A finished run of the
+  same job (algorithm, preset, settings, env, seed, budget) made by the current package code (a
+  hash of its source; both kept in the sweep's ``job.json`` of the folder) is reused, an
+  unfinished one resumed, a stale one rerun: rerunning the command after a change of the
+  defaults or of an algorithm reruns what changed (``--keep``: compare the job only;
+  ``--fresh``: rerun everything).
 
     .venv/bin/python benchmarks/paper_ivb.py --full     # 4 x 10 tasks, 300 rollouts (~40 min)
     .venv/bin/python benchmarks/paper_ivb.py --small    # 4 x 2 tasks, 100 rollouts (~6 min)
@@ -37,42 +39,28 @@ by the number of points). Writes under ``--out`` (default ``benchmarks/results/i
 from __future__ import annotations
 
 import argparse
-import csv
-import json
 import math
-import multiprocessing
-import os
-import platform
-import shlex
-import shutil
-import statistics
 import sys
 import time
-from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _common import (
+    Job,
+    Method,
+    command_line,
+    figure,
+    machine_line,
+    plot_band,
+    run_jobs,
+    save_png,
+    standard_error,
+    write_csv,
+)
 
 ENV_ID = "rcnmp/ViaPoints-v0"
-METHOD_FILE = "method.json"
-
-
-@dataclass(frozen=True)
-class Method:
-    """One line of the comparison: an algorithm of the registry, its switches, a preset."""
-
-    label: str
-    """Name in tables and legends."""
-    algo: str
-    """Algorithm name of :data:`rcnmp_opt.algorithms.ALGORITHMS`."""
-    settings: dict[str, Any] = field(default_factory=dict)
-    """Config fields changed from the defaults (or from the preset)."""
-    preset: str | None = None
-    """Name of an :class:`~rcnmp_opt.RCNMPConfig` classmethod giving the base config."""
-
 
 METHODS: dict[str, Method] = {
     "rcnmp": Method("RC-NMP", "rcnmp"),
@@ -88,181 +76,13 @@ METHODS: dict[str, Method] = {
 """Method key -> definition, in table order."""
 
 
-@dataclass(frozen=True)
-class Job:
-    """One run: a method on one task (``env_id`` with ``env_kwargs``, reset with ``seed``)."""
-
-    key: str
-    """Method key (of :data:`METHODS`, or of the calling script's table)."""
-    method: Method
-    env_id: str
-    env_kwargs: dict[str, Any]
-    seed: int
-    """Run seed: the optimizer's seed and every rollout's ``reset`` seed (the task)."""
-    budget: int
-    out: str
-    """Run folder."""
-    check_code: bool = True
-    """Reuse a finished run only when the package's code is the one that made it (not only its
-    settings): a change of the algorithm that keeps its settings reruns it."""
-
-
-# ------------------------------------------------------------------------------- running
-
-
-def _jsonable(x: Any) -> Any:
-    return json.loads(json.dumps(x, default=lambda v: np.asarray(v).tolist()))
-
-
-def make_optimizer(method: Method, env: Any, seed: int) -> Any:
-    """The optimizer of ``method`` for ``env``: the registry's ``from_env`` with the method's
-    settings, on top of its preset when it names one."""
-    from rcnmp_opt.algorithms import make_optimizer as registry_make
-
-    if method.preset is None:
-        return registry_make(method.algo, env, seed=seed, settings=method.settings)
-    from rcnmp_opt import RCNMPConfig, RCNMPOptimizer
-
-    if method.algo != "rcnmp":
-        raise ValueError(f"presets are RC-NMP configs; method {method.label!r} is {method.algo}")
-    config = getattr(RCNMPConfig, method.preset)(**method.settings)
-    return RCNMPOptimizer.from_env(env, seed=seed, config=config)
-
-
-def code_version() -> str:
-    """A hash of the package's source (``rcnmp_opt``, its environments and baselines, their
-    assets): what a run folder's results depend on besides its settings."""
-    import hashlib
-
-    import rcnmp_opt
-    import rcnmp_opt.baselines
-    import rcnmp_opt.envs
-
-    files: set[Path] = set()
-    for pkg in (rcnmp_opt, rcnmp_opt.envs, rcnmp_opt.baselines):
-        root = Path(pkg.__file__).resolve().parent
-        files |= {f for f in root.rglob("*") if f.suffix in (".py", ".xml") and f.is_file()}
-    h = hashlib.sha256()
-    for f in sorted(files):
-        h.update(f.name.encode() + b"\0" + f.read_bytes())
-    return h.hexdigest()[:16]
-
-
-def _finished(out: Path, config: dict[str, Any], budget: int, code: str | None) -> bool | None:
-    """True: ``out`` holds this exact run, finished; False: partly done (resume it); None:
-    nothing there, or a stale run (other settings, budget or code, when ``code`` is given),
-    which is removed."""
-    from rcnmp_opt.running.results import is_run_dir, load_run
-
-    if not out.exists():
-        return None
-    if is_run_dir(out):
-        run = load_run(out)
-        old = run.config
-        meta = out / METHOD_FILE
-        old_code = json.loads(meta.read_text()).get("code") if meta.is_file() else None
-        same = (
-            old.get("settings") == config["settings"]
-            and old.get("env") == config["env"]
-            and old.get("budget") == budget
-            and old.get("algorithm") == config["algorithm"]
-            and (code is None or old_code == code)
-        )
-        if same:
-            return run.evaluations >= budget
-    shutil.rmtree(out)
-    return None
-
-
-def run_job(job: Job) -> dict[str, Any]:
-    """Run (or reuse) one job's run folder; its best reward, first success and wall time."""
-    import gymnasium as gym
-
-    import rcnmp_opt  # noqa: F401  (registers the environments)
-    from rcnmp_opt.core.checkpoint import package_version
-    from rcnmp_opt.running.results import load_run
-    from rcnmp_opt.running.runner import optimize
-
-    env = gym.make(job.env_id, **job.env_kwargs)
-    out = Path(job.out)
-    try:
-        opt = make_optimizer(job.method, env, job.seed)
-        config = {
-            "algorithm": opt.algorithm,
-            "settings": _jsonable(opt.config.to_dict()),
-            "env": {"id": job.env_id, "kwargs": _jsonable(job.env_kwargs)},
-        }
-        code = code_version()
-        state = _finished(out, config, job.budget, code if job.check_code else None)
-        reused = state is True
-        if not reused:
-            out.mkdir(parents=True, exist_ok=True)
-            meta = {
-                **asdict(job.method),
-                "key": job.key,
-                "package_version": package_version(),
-                "code": code,
-            }
-            (out / METHOD_FILE).write_text(json.dumps(meta, indent=2) + "\n")
-            optimize(env, opt, budget=job.budget, seed=job.seed, out=out, resume=state is False)
-    finally:
-        env.close()
-    run = load_run(out)
-    return {
-        "key": job.key,
-        "seed": job.seed,
-        "env_kwargs": dict(job.env_kwargs),
-        "best_reward": run.best_reward,
-        "first_success": run.first_success,
-        "seconds": float(run.history[-1]["wall_time"]),
-        "reused": reused,
-    }
-
-
-def _init_worker(threads: int) -> None:
-    import torch
-
-    torch.set_num_threads(threads)
-
-
-def run_all(
-    jobs: Sequence[Job], n_jobs: int, threads: int, describe: Callable[[dict[str, Any]], str]
-) -> list[dict[str, Any]]:
-    """Every job, ``n_jobs`` at a time (in job order), printing ``describe(row)`` per run."""
-    start = time.perf_counter()
-    rows: list[dict[str, Any]] = []
-
-    def report(row: dict[str, Any]) -> None:
-        rows.append(row)
-        elapsed = time.perf_counter() - start
-        tag = "reused" if row["reused"] else f"{row['seconds']:.1f} s"
-        print(f"[{len(rows)}/{len(jobs)} {elapsed:6.0f} s] {describe(row)} ({tag})", flush=True)
-
-    if n_jobs <= 1:
-        _init_worker(threads)
-        for job in jobs:
-            report(run_job(job))
-    else:
-        # spawn, not fork: the parent may have run torch (forked torch threads can hang)
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(
-            n_jobs, mp_context=ctx, initializer=_init_worker, initargs=(threads,)
-        ) as pool:
-            for row in pool.map(run_job, jobs):
-                report(row)
-    return rows
-
-
 # ------------------------------------------------------------------------------- results
-
-
-def _se(values: Sequence[float]) -> float:
-    return statistics.stdev(values) / math.sqrt(len(values)) if len(values) > 1 else math.nan
 
 
 def error_curves(job_list: Sequence[Job]) -> list[tuple[np.ndarray, np.ndarray]]:
     """``(rollouts, best error per point so far)`` of each job's run."""
-    from rcnmp_opt.running.results import best_curve, load_run
+    from rcnmp_opt.running.results import best_curve
+    from rcnmp_opt.running.rundir import load_run
 
     curves = []
     for job in job_list:
@@ -292,7 +112,7 @@ def summary_rows(
                     "n_points": n,
                     "tasks": len(sel),
                     "error_mean": float(np.mean(err)),
-                    "error_se": _se(err),
+                    "error_se": standard_error(err),
                     "error_median": float(np.median(err)),
                     "successes": sum(r["first_success"] is not None for r in sel),
                     "seconds_mean": float(np.mean([r["seconds"] for r in sel])),
@@ -306,14 +126,6 @@ def summary_rows(
                 }
             )
     return out
-
-
-def write_csv(table: Sequence[dict[str, Any]], path: Path) -> None:
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(table[0]))
-        writer.writeheader()
-        for row in table:
-            writer.writerow({k: ("" if v != v else v) for k, v in row.items()})  # NaN: empty
 
 
 def _cell(row: dict[str, Any] | None) -> str:
@@ -343,8 +155,7 @@ def markdown(
         f"Command: `{command}`  ",
         f"{tasks} tasks per number of points (task k = `env.reset(seed=k)`); mean ± standard "
         f"error over tasks; successes: mean distance per point <= 0.01. "
-        f"Machine: {platform.machine()}, {os.cpu_count()} CPUs, Python "
-        f"{platform.python_version()}; wall time {wall / 60:.1f} min ({reused} of the runs "
+        f"{machine_line()}; wall time {wall / 60:.1f} min ({reused} of the runs "
         f"reused from an earlier call; the runs' own time adds up to {run_seconds / 60:.1f} min).",
         "",
         f"| method | all tasks | {head} | successes | RC-NMP lower on | s per run |",
@@ -360,46 +171,6 @@ def markdown(
         )
     lines += ["", "RC-NMP lower on: tasks on which RC-NMP's error is below the method's."]
     return "\n".join(lines) + "\n"
-
-
-def _figure(size: tuple[float, float]) -> tuple[Any, Any]:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=size, dpi=100, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig, fig.subplots()
-
-
-def save_png(fig: Any, path: Path, colors: int = 256) -> Path:
-    """Save ``fig`` as a PNG quantized to ``colors`` colours (octree: the legend's colours stay
-    true), a third of the size or less, so that committed figures stay small."""
-    import io
-
-    from PIL import Image
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    buf.seek(0)
-    with Image.open(buf) as im:
-        q = im.convert("RGB").quantize(colors, Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE)
-        q.save(path, format="PNG", optimize=True)
-    return path
-
-
-def plot_band(
-    ax: Any, curves: Sequence[tuple[np.ndarray, np.ndarray]], label: str, color: str, **kw: Any
-) -> None:
-    """The mean of ``curves`` with a band of one standard error (on their common grid)."""
-    from rcnmp_opt.running.results import mean_curve
-
-    grid, mean, se, _ = mean_curve(curves)
-    ax.plot(grid, mean, color=color, label=label, drawstyle="steps-post", **kw)
-    ok = np.isfinite(se)
-    low = mean - se
-    if ax.get_yscale() == "log":  # keep the band's floor positive
-        low = np.maximum(low, 0.5 * mean)
-    ax.fill_between(grid[ok], low[ok], (mean + se)[ok], color=color, alpha=0.18, lw=0, step="post")
 
 
 def _style(ax: Any, budget: int, title: str, legend_outside: bool) -> None:
@@ -429,26 +200,32 @@ _LINE = {
 }
 
 
-def plot_left(jobs: Sequence[Job], keys: Sequence[str], budget: int, path: Path) -> None:
+def plot_left(
+    jobs: Sequence[tuple[str, Job]], keys: Sequence[str], budget: int, path: Path
+) -> None:
     """Fig. 4 left: every method, all tasks pooled."""
-    fig, ax = _figure((8.4, 4.6))
+    fig, axes = figure((8.4, 4.6))
+    ax = axes[0, 0]
     ax.set_yscale("log")
-    n_tasks = len({(j.env_kwargs["n_points"], j.seed) for j in jobs})
+    n_tasks = len({(j.env_kwargs["n_points"], j.seed) for _, j in jobs})
     for key in keys:
-        sel = [j for j in jobs if j.key == key]
+        sel = [j for k, j in jobs if k == key]
         color = f"C{list(METHODS).index(key)}"  # one colour per method, whichever are drawn
         plot_band(ax, error_curves(sel), METHODS[key].label, color, **_LINE.get(key, {"lw": 1.4}))
-    n_text = ", ".join(str(n) for n in sorted({j.env_kwargs["n_points"] for j in jobs}))
+    n_text = ", ".join(str(n) for n in sorted({j.env_kwargs["n_points"] for _, j in jobs}))
     _style(ax, budget, f"Via points ({n_text} points): mean ± s.e. over {n_tasks} tasks", True)
     save_png(fig, path)
 
 
-def plot_right(jobs: Sequence[Job], n_points: Sequence[int], budget: int, path: Path) -> None:
+def plot_right(
+    jobs: Sequence[tuple[str, Job]], n_points: Sequence[int], budget: int, path: Path
+) -> None:
     """Fig. 4 right: RC-NMP per number of points."""
-    fig, ax = _figure((6.0, 4.6))
+    fig, axes = figure((6.0, 4.6))
+    ax = axes[0, 0]
     ax.set_yscale("log")
     for i, n in enumerate(n_points):
-        sel = [j for j in jobs if j.key == "rcnmp" and j.env_kwargs["n_points"] == n]
+        sel = [j for k, j in jobs if k == "rcnmp" and j.env_kwargs["n_points"] == n]
         plot_band(ax, error_curves(sel), f"{n} points ({len(sel)} tasks)", f"C{i}", lw=2)
     _style(ax, budget, "RC-NMP per number of via points: mean ± s.e.", False)
     save_png(fig, path)
@@ -484,7 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--keep",
         action="store_true",
-        help="reuse finished runs whose settings match even if the package's code changed",
+        help="reuse finished runs of the same job even if the package's code changed",
     )
     return p
 
@@ -501,27 +278,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise SystemExit(f"unknown method {unknown[0]!r}; known: {', '.join(METHODS)}")
     if tasks < 1 or budget < 1 or args.jobs < 1 or min(n_points) < 1:
         raise SystemExit("--tasks, --budget, --jobs and --n-points must be positive")
-    if args.fresh and (out / "runs").exists():
-        shutil.rmtree(out / "runs")
     jobs = [
-        Job(
+        (
             key,
-            METHODS[key],
-            ENV_ID,
-            {"n_points": n},
-            k,
-            budget,
-            str(out / "runs" / key / f"n{n}" / f"task{k}"),
-            check_code=not args.keep,
+            METHODS[key].job(
+                ENV_ID, k, budget, out / "runs" / key / f"n{n}" / f"task{k}", {"n_points": n}
+            ),
         )
         for key in keys
         for n in n_points
         for k in range(tasks)
     ]
-    command = shlex.join([Path(sys.executable).name, *sys.argv])
+    command = command_line()
     print(f"{command}: {len(jobs)} runs ({len(keys)} methods x {len(n_points)} x {tasks} tasks)")
     start = time.perf_counter()
-    rows = run_all(jobs, args.jobs, args.threads, _describe)
+    rows = run_jobs(
+        jobs,
+        describe=_describe,
+        parallel=args.jobs,
+        threads=args.threads,
+        keep=args.keep,
+        fresh_root=out / "runs" if args.fresh else None,
+    )
     for row in rows:
         row["n_points"] = row["env_kwargs"]["n_points"]
         row["error"] = -row["best_reward"] / row["n_points"]

@@ -19,25 +19,23 @@ Writes, per environment, under ``--out`` (default ``benchmarks/results``) in ``i
 - ``population.png``: each method's final population on its first seed, over the scene;
 - ``best_paths.png``: each method's best executed path of every seed, coloured by pass mode
   (S or reverse S: both modes of the task);
-- ``runs/<method>/seed<k>/``: run folders (git-ignored), reused when finished with the current
-  settings (see ``paper_ivb.py``).
+- ``runs/<method>/seed<k>/``: run folders (git-ignored), one
+  :class:`rcnmp_opt.running.sweep.Job` each, reused when finished by the same job and package
+  code (the sweep's ``job.json``; see ``paper_ivb.py``).
 
     .venv/bin/python benchmarks/paper_ivc.py --full    # 50 seeds 2D (~21 min), 10 UR10 (~5 min)
     .venv/bin/python benchmarks/paper_ivc.py --small   # 4 seeds 2D, 2 UR10, 200 rollouts (~2 min)
     .venv/bin/python benchmarks/paper_ivc.py --full --long-budget 2500 --ur10-seeds 0
 
-``--small`` writes to ``runs/paper`` unless ``--out`` is given. The run machinery (run folders,
-reuse, parallel jobs, bands) is shared with ``paper_ivb.py``, imported from beside this file.
+``--small`` writes to ``runs/paper`` unless ``--out`` is given. The runs go through the
+package's sweep (:func:`rcnmp_opt.running.sweep.run_sweep`), the tables and figures through the
+helpers of ``_common.py`` beside this file, as in ``paper_ivb.py``.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import os
-import platform
-import shlex
-import shutil
 import statistics
 import sys
 import time
@@ -46,9 +44,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper_ivb import Job, Method, plot_band, run_all, save_png, write_csv
+from _common import (
+    Job,
+    Method,
+    command_line,
+    figure,
+    machine_line,
+    plot_band,
+    run_jobs,
+    save_png,
+    standard_error,
+    write_csv,
+)
 
 ENV_2D, ENV_UR10 = "rcnmp/BottlePassing2D-v0", "rcnmp/BottlePassingUR10-v0"
 WINDOW = 400
@@ -73,23 +80,21 @@ DEFAULT_UR10 = "rcnmp,cmaes,dreps"
 # ------------------------------------------------------------------------------- results
 
 
-def _se(values: Sequence[float]) -> float:
-    return statistics.stdev(values) / math.sqrt(len(values)) if len(values) > 1 else math.nan
-
-
 def _best_at(run: Any, rollouts: int) -> float:
     """Best reward after ``rollouts`` rollouts (the last history row at or before them)."""
     rows = [r for r in run.history if r["evaluations"] <= rollouts and r["best_reward"] is not None]
     return float(rows[-1]["best_reward"]) if rows else -math.inf
 
 
-def summary_rows(jobs: Sequence[Job], keys: Sequence[str], window: int) -> list[dict[str, Any]]:
+def summary_rows(
+    jobs: Sequence[tuple[str, Job]], keys: Sequence[str], window: int
+) -> list[dict[str, Any]]:
     """One row per method over its seeds."""
-    from rcnmp_opt.running.results import load_run
+    from rcnmp_opt.running.rundir import load_run
 
     out = []
     for key in keys:
-        runs = [load_run(j.out) for j in jobs if j.key == key]
+        runs = [load_run(j.out) for k, j in jobs if k == key]
         if not runs:
             continue
         firsts = [r.first_success for r in runs if r.first_success is not None]
@@ -106,9 +111,9 @@ def summary_rows(jobs: Sequence[Job], keys: Sequence[str], window: int) -> list[
                 "successes_within_budget": len(firsts),
                 "median_rollouts_to_success": float(statistics.median(firsts)) if firsts else "",
                 f"best_reward_at_{window}_mean": float(np.mean(at_window)),
-                f"best_reward_at_{window}_se": _se(at_window),
+                f"best_reward_at_{window}_se": standard_error(at_window),
                 "final_best_reward_mean": float(np.mean(final)),
-                "final_best_reward_se": _se(final),
+                "final_best_reward_se": standard_error(final),
                 "seconds_mean": float(np.mean([r.history[-1]["wall_time"] for r in runs])),
             }
         )
@@ -147,28 +152,18 @@ def markdown(table: Sequence[dict[str, Any]], window: int, title: str, footer: s
 # ------------------------------------------------------------------------------- figures
 
 
-def _figure(
-    n_rows: int, n_cols: int, size: tuple[float, float], dpi: int = 100
-) -> tuple[Any, np.ndarray]:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(size[0] * n_cols, size[1] * n_rows), dpi=dpi, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig, fig.subplots(n_rows, n_cols, squeeze=False)
-
-
 def plot_curves(
-    jobs: Sequence[Job], keys: Sequence[str], window: int, title: str, path: Path
+    jobs: Sequence[tuple[str, Job]], keys: Sequence[str], window: int, title: str, path: Path
 ) -> None:
     """Best reward so far and the share of seeds with a success, vs rollouts."""
-    from rcnmp_opt.running.results import best_curve, load_run
+    from rcnmp_opt.running.results import best_curve
+    from rcnmp_opt.running.rundir import load_run
 
-    fig, axes = _figure(1, 2, (5.4, 4.2))
+    fig, axes = figure((5.4, 4.2), 1, 2)
     ax, ax_s = axes[0]
-    longest = max(j.budget for j in jobs if j.key in keys)
+    longest = max(j.budget for k, j in jobs if k in keys)
     for key in keys:
-        runs = [load_run(j.out) for j in jobs if j.key == key]
+        runs = [load_run(j.out) for k, j in jobs if k == key]
         if not runs:
             continue
         color = f"C{list(METHODS).index(key)}"  # one colour per method, whichever are drawn
@@ -177,7 +172,7 @@ def plot_curves(
         if key.endswith("-long"):
             style["ls"] = "--"
         plot_band(ax, [best_curve(r) for r in runs], label, color, **style)
-        grid = np.arange(0, max(j.budget for j in jobs if j.key == key) + 1)
+        grid = np.arange(0, max(j.budget for k, j in jobs if k == key) + 1)
         firsts = np.array([math.inf if r.first_success is None else r.first_success for r in runs])
         share = (firsts[None, :] <= grid[:, None]).mean(axis=1)
         ax_s.plot(grid, share, color=color, label=label, **style)
@@ -200,19 +195,19 @@ def plot_curves(
     save_png(fig, path)
 
 
-def plot_population(jobs: Sequence[Job], keys: Sequence[str], path: Path) -> None:
+def plot_population(jobs: Sequence[tuple[str, Job]], keys: Sequence[str], path: Path) -> None:
     """Each method's final population on its lowest seed, over the scene."""
     from rcnmp_opt.running.plotting import draw_bottle_population, scene_of
-    from rcnmp_opt.running.results import load_run
+    from rcnmp_opt.running.rundir import load_run
 
     chosen = []
     for key in keys:
-        mine = [j for j in jobs if j.key == key]
+        mine = [j for k, j in jobs if k == key]
         if mine:
             chosen.append((key, min(mine, key=lambda j: j.seed)))
     n_cols = min(3, len(chosen))
     n_rows = math.ceil(len(chosen) / n_cols)
-    fig, axes = _figure(n_rows, n_cols, (4.8, 6.2), dpi=80)
+    fig, axes = figure((4.8, 6.2), n_rows, n_cols, dpi=80)
     for ax in axes.flat[len(chosen) :]:
         ax.set_axis_off()
     for ax, (key, job) in zip(axes.flat, chosen, strict=False):
@@ -228,7 +223,7 @@ def plot_population(jobs: Sequence[Job], keys: Sequence[str], path: Path) -> Non
     save_png(fig, path)
 
 
-def plot_best_paths(jobs: Sequence[Job], keys: Sequence[str], path: Path) -> None:
+def plot_best_paths(jobs: Sequence[tuple[str, Job]], keys: Sequence[str], path: Path) -> None:
     """Each method's best executed path of every seed, coloured by pass mode."""
     import gymnasium as gym
     from matplotlib.lines import Line2D
@@ -236,21 +231,21 @@ def plot_best_paths(jobs: Sequence[Job], keys: Sequence[str], path: Path) -> Non
 
     import rcnmp_opt
     from rcnmp_opt.running.plotting import pass_modes
-    from rcnmp_opt.running.results import load_run
+    from rcnmp_opt.running.rundir import load_run
 
-    keys = [k for k in keys if any(j.key == k for j in jobs)]
+    keys = [k for k in keys if any(key == k for key, _ in jobs)]
     n_cols = min(3, len(keys))
     n_rows = math.ceil(len(keys) / n_cols)
-    fig, axes = _figure(n_rows, n_cols, (3.6, 4.4))
+    fig, axes = figure((3.6, 4.4), n_rows, n_cols)
     for ax in axes.flat[len(keys) :]:
         ax.set_axis_off()
     colors = {"S": "tab:blue", "reverse S": "tab:orange", "no crossing": "tab:gray"}
-    env = gym.make(jobs[0].env_id, **jobs[0].env_kwargs)
+    env = gym.make(jobs[0][1].env, **jobs[0][1].env_kwargs)
     u: Any = env.unwrapped
     try:
         for ax, key in zip(axes.flat, keys, strict=False):
             paths, ok = [], []
-            for job in (j for j in jobs if j.key == key):
+            for job in (j for k, j in jobs if k == key):
                 run = load_run(job.out)
                 if run.best is None:
                     continue
@@ -303,18 +298,15 @@ def experiment(
     command: str,
 ) -> list[dict[str, Any]]:
     """Run ``keys`` on ``env_id`` for ``seeds`` seeds; write the summaries and figures."""
-    if args.fresh and (out / "runs").exists():
-        shutil.rmtree(out / "runs")
     jobs = [
-        Job(
+        (
             key,
-            METHODS[key],
-            env_id,
-            {},
-            s,
-            long_budget if key.endswith("-long") else budget,
-            str(out / "runs" / key / f"seed{s}"),
-            check_code=not args.keep,
+            METHODS[key].job(
+                env_id,
+                s,
+                long_budget if key.endswith("-long") else budget,
+                out / "runs" / key / f"seed{s}",
+            ),
         )
         for key in keys
         for s in range(seeds)
@@ -330,7 +322,14 @@ def experiment(
         )
 
     start = time.perf_counter()
-    rows = run_all(jobs, args.jobs, args.threads, describe)
+    rows = run_jobs(
+        jobs,
+        describe=describe,
+        parallel=args.jobs,
+        threads=args.threads,
+        keep=args.keep,
+        fresh_root=out / "runs" if args.fresh else None,
+    )
     wall = time.perf_counter() - start
     window = min(WINDOW, budget)
     out.mkdir(parents=True, exist_ok=True)
@@ -339,8 +338,7 @@ def experiment(
     reused = sum(r["reused"] for r in rows)
     footer = (
         f"Command: `{command}`  \n{seeds} seeds (optimizer and reset seed), registry defaults. "
-        f"Machine: {platform.machine()}, {os.cpu_count()} CPUs, Python "
-        f"{platform.python_version()}; wall time {wall / 60:.1f} min ({reused} runs reused; the "
+        f"{machine_line()}; wall time {wall / 60:.1f} min ({reused} runs reused; the "
         f"runs' own time adds up to {sum(r['seconds'] for r in rows) / 60:.1f} min)."
     )
     md = markdown(table, window, f"Paper IV.C: {short}", footer)
@@ -397,7 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--keep",
         action="store_true",
-        help="reuse finished runs whose settings match even if the package's code changed",
+        help="reuse finished runs of the same job even if the package's code changed",
     )
     return p
 
@@ -415,7 +413,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise SystemExit("the *-long methods need --long-budget N (e.g. 2500)")
     if seeds < 0 or ur10_seeds < 0 or budget < 1 or args.jobs < 1 or args.long_budget < 0:
         raise SystemExit("--seeds, --ur10-seeds and --long-budget must be >= 0, --budget >= 1")
-    command = shlex.join([Path(sys.executable).name, *sys.argv])
+    command = command_line()
     print(command)
     if seeds:
         experiment(ENV_2D, keys_2d, seeds, budget, args.long_budget, root / "ivc_2d", args, command)

@@ -66,6 +66,12 @@ def test_refresh_reuses_same_jobs_resumes_unfinished_ones_and_reruns_stale_ones(
     meta_path.write_text(json.dumps({**meta, "code": "0000"}))
     assert run_sweep([jobs[2]], check_code=False)[0].reused
     assert not run_sweep([jobs[2]])[0].reused
+    # without the code check, a run whose resolved settings differ (a changed default) is stale
+    config_path = Path(jobs[2].out) / rundir.CONFIG_FILE
+    config = json.loads(config_path.read_text())
+    config["settings"]["sigma0"] = 0.05
+    config_path.write_text(json.dumps(config))
+    assert not run_sweep([jobs[2]], check_code=False)[0].reused
     # an unfinished run (killed: no "finished") is resumed, not restarted
     cm = jobs[1]  # CMA-ES, 20 a generation: 40 then 60 rollouts is the 60-rollout run
     meta = json.loads((Path(cm.out) / rundir.JOB_FILE).read_text())

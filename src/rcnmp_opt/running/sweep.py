@@ -13,8 +13,10 @@ What happens to a folder that already holds a run is the sweep's ``existing`` po
 - ``"resume"``: continue it from its checkpoint (a finished run is left as it is); a run made
   with other settings is an error of that job;
 - ``"refresh"``: reuse it when it was made by the same job (algorithm, preset, settings, env,
-  seed, budget) and, with ``check_code``, the same package code (a hash of the package's source,
-  :func:`code_version`); resume it when that run is unfinished; delete and rerun it otherwise.
+  seed, budget) and the same package code (a hash of the source that results depend on,
+  :func:`code_version`; with ``check_code=False``, the same resolved settings instead,
+  :func:`resolved_settings`); resume it when that run is unfinished; delete and rerun it
+  otherwise.
 
 Each run folder gets a ``job.json``: the job, the code version, and whether the run finished.
 """
@@ -43,6 +45,8 @@ __all__ = [
     "Job",
     "JobResult",
     "code_version",
+    "describe_failures",
+    "resolved_settings",
     "run_job",
     "run_sweep",
 ]
@@ -117,21 +121,48 @@ class JobResult:
         return self.error is None
 
 
+_NOT_RESULTS = ("cli.py", "demo.py", "plotting.py", "results.py", "sweep.py")
+"""Modules whose code does not change what a run computes (the package's own names)."""
+
+
 @lru_cache(maxsize=1)
 def code_version() -> str:
-    """A hash of the package's source (``rcnmp_opt``, its environments and baselines, their
-    assets): what a run's results depend on besides its job."""
+    """A hash of the package's source that a run's results depend on besides its job: the
+    optimizers, environments (and their assets), baselines and the runner, not the command line,
+    the figures or the summaries."""
     roots = {  # envs/ and baselines/ may lie apart from the package (an editable install)
         Path(str(importlib.import_module(name).__file__)).resolve().parent
         for name in ("rcnmp_opt", "rcnmp_opt.envs", "rcnmp_opt.baselines")
     }
     files = sorted(
-        {f for r in roots for f in r.rglob("*") if f.suffix in (".py", ".xml") and f.is_file()}
+        {
+            f
+            for r in roots
+            for f in r.rglob("*")
+            if f.suffix in (".py", ".xml") and f.is_file() and f.name not in _NOT_RESULTS
+        }
     )
     h = hashlib.sha256()
     for f in files:
         h.update(f.name.encode() + b"\0" + f.read_bytes())
     return h.hexdigest()[:16]
+
+
+def resolved_settings(job: Job) -> dict[str, Any]:
+    """Every setting the job's optimizer gets (preset, family preset and defaults resolved),
+    as ``config.json`` holds them: a finished run whose settings differ is stale even when the
+    package code is not compared."""
+    import gymnasium as gym
+
+    import rcnmp_opt  # noqa: F401  (registers the rcnmp/... ids)
+    from rcnmp_opt.algorithms import make_optimizer
+
+    env = gym.make(job.env, **dict(job.env_kwargs))
+    try:
+        opt = make_optimizer(job.algo, env, seed=job.seed, settings=job.settings, preset=job.preset)
+        return dict(rundir.jsonable(opt.config.to_dict()))
+    finally:
+        env.close()
 
 
 # ---------------------------------------------------------------------------------- one job
@@ -188,11 +219,12 @@ def run_job(
             if existing == "refuse":
                 raise FileExistsError(f"{folder} already holds a run")
             meta = _read_job(folder)
-            same = (
-                meta is not None
-                and meta.get("job") == job.identity()
-                and (not check_code or meta.get("code") == code_version())
-            )
+            same = meta is not None and meta.get("job") == job.identity()
+            if same and check_code:
+                same = meta is not None and meta.get("code") == code_version()
+            elif same:  # the code may differ: then the resolved settings must not
+                config = json.loads((folder / rundir.CONFIG_FILE).read_text())
+                same = config.get("settings") == resolved_settings(job)
             if same and meta is not None and meta.get("finished"):
                 return _result(job, folder, reused=True)
             if existing == "refresh" and not same:
