@@ -36,8 +36,8 @@ test-all: $(STAMP) sysdeps
 	MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa $(PY) -m pytest -q -m ""
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check src envs baselines tests benchmarks
-	$(VENV)/bin/ruff format --check src envs baselines tests benchmarks
+	$(VENV)/bin/ruff check src envs baselines tests benchmarks examples
+	$(VENV)/bin/ruff format --check src envs baselines tests benchmarks examples
 	$(VENV)/bin/mypy
 
 bench: $(STAMP)

@@ -17,6 +17,7 @@ when interrupted (a run folder can then be continued with ``--resume``).
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import math
 import os
@@ -98,7 +99,38 @@ def _json_object(text: str | None, what: str) -> dict[str, Any]:
 
 
 def _env_dirname(env_id: str) -> str:
-    return env_id.split("/", 1)[1] if env_id.startswith("rcnmp/") else env_id.replace("/", "_")
+    """A folder name for an environment id: ``rcnmp/X-v0`` is ``X-v0``; any other character
+    that is not a letter, a digit, ``.``, ``-`` or ``_`` (``/`` and ``:`` of ``mod:ns/X-v0``,
+    which break scp and Windows paths) becomes ``_``. The real id stays in ``config.json``."""
+    name = env_id.removeprefix("rcnmp/")
+    return "".join(c if c.isalnum() or c in "._-" else "_" for c in name)
+
+
+def env_spec(env_id: str) -> Any:
+    """The registration of ``env_id`` (a registered id, or ``module:Env-v0`` whose module is
+    imported first, from the current folder too), for every subcommand alike; a bad id is a
+    :class:`UsageError` of one line with what to do."""
+    import gymnasium as gym
+
+    import rcnmp_opt  # noqa: F401  (registers the rcnmp/... ids)
+
+    module, sep, name = str(env_id).rpartition(":")
+    if sep:
+        try:
+            importlib.import_module(module)
+        except ImportError as exc:
+            raise UsageError(
+                f"environment {env_id!r}: cannot import module {module!r} ({exc}); run from the "
+                "folder that holds it, or add its folder to PYTHONPATH"
+            ) from None
+    try:
+        return gym.spec(name)
+    except gym.error.Error as exc:
+        ours = ", ".join(e for e in gym.registry if e.startswith("rcnmp/"))
+        raise UsageError(
+            f"unknown environment {env_id!r} ({exc}); this package registers {ours}; an "
+            "environment of your own module is named module:Env-v0"
+        ) from None
 
 
 def _fmt(x: float | None) -> str:
@@ -215,6 +247,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     settings = parse_settings(args.set)  # checked by optimize, before any file is written
     if args.algo.strip().lower() not in ALGORITHMS:
         get_algorithm(args.algo)  # raises UnknownAlgorithmError naming the known ones
+    env_spec(args.env)
     workers = _check_workers(args.workers)
     env_kwargs = _json_object(args.env_kwargs, "--env-kwargs")
     started = _connect_ray(args)
@@ -334,6 +367,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     cfg = load_compare_config(args.config) if args.config else {}
     algos = _str_list(args.algos if args.algos is not None else cfg.get("algos", ""), "algos")
     envs = _str_list(args.envs if args.envs is not None else cfg.get("envs", ""), "envs")
+    for env in envs:
+        env_spec(env)
     seeds = parse_seeds(args.seeds if args.seeds is not None else cfg.get("seeds", "0"))
     budget = args.budget if args.budget is not None else cfg.get("budget")
     workers = _check_workers(args.workers if args.workers is not None else cfg.get("workers"))
@@ -489,10 +524,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
     import rcnmp_opt  # noqa: F401  (registers the ids)
 
-    try:
-        spec = gym.spec(env_id)
-    except gym.error.Error as exc:
-        raise UsageError(str(exc)) from None
+    spec = env_spec(env_id)
     entry = spec.entry_point
     creator = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
     env_class_modes = list(getattr(creator, "metadata", {}).get("render_modes", []))
@@ -672,6 +704,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    if "" not in sys.path and os.getcwd() not in sys.path:
+        # as `python -m` does: a `module:Env-v0` id imports a module of the current folder
+        sys.path.insert(0, os.getcwd())
     try:
         return int(args.func(args))
     except KeyboardInterrupt:

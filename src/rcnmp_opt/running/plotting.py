@@ -25,6 +25,7 @@ __all__ = [
     "LEARNING_CURVE_FILE",
     "POPULATION_PLOT_FILE",
     "draw_bottle_population",
+    "draw_trajectory_population",
     "draw_via_point_population",
     "pass_modes",
     "plot_dir",
@@ -298,20 +299,80 @@ def draw_via_point_population(
     ax.set_title(f"{title}\n{len(paths)} trajectories", fontsize="small")
 
 
+_MAX_DIMS = 6  # dimensions drawn by draw_trajectory_population
+
+
+def draw_trajectory_population(
+    ax: Any, population: dict[str, np.ndarray], title: str, best: np.ndarray | None = None
+) -> None:
+    """Any task: each dimension of the generation's trajectories against normalized time, one
+    strip per dimension (the first six), coloured by reward, the generation's best in black and
+    the run's ``best`` (T, d) in magenta."""
+    from matplotlib import colormaps
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+    from matplotlib.lines import Line2D
+
+    trajs = np.asarray(population["trajectories"], dtype=np.float64)  # (N, T, d)
+    rewards = np.where(population["failed"], np.nan, population["rewards"])
+    finite = rewards[np.isfinite(rewards)]
+    norm = Normalize(finite.min(), finite.max()) if finite.size else Normalize(0, 1)
+    cmap = colormaps["viridis"]
+    t = np.linspace(0.0, 1.0, trajs.shape[1])
+    d = min(trajs.shape[2], _MAX_DIMS)
+    ax.set_axis_off()
+    ax.set_title(
+        f"{title}\n{len(trajs)} trajectories"
+        + (f" (first {d} of {trajs.shape[2]} dimensions)" if trajs.shape[2] > d else ""),
+        fontsize="small",
+    )
+    top = int(np.nanargmax(rewards)) if finite.size else None
+    for j in range(d):
+        strip = ax.inset_axes((0.0, 1.0 - (j + 1) / d, 1.0, 1.0 / d - 0.03))
+        for traj, r in zip(trajs, rewards, strict=True):
+            color = cmap(norm(r)) if np.isfinite(r) else "lightgray"
+            strip.plot(t, traj[:, j], color=color, lw=0.7, alpha=0.6)
+        if top is not None:
+            strip.plot(t, trajs[top, :, j], color="black", lw=1.8)
+        if best is not None and np.shape(best) == trajs.shape[1:]:
+            strip.plot(t, best[:, j], color="magenta", lw=1.8)
+        strip.set_ylabel(f"dim {j}", fontsize="x-small")
+        strip.tick_params(labelsize="x-small")
+        strip.grid(alpha=0.25)
+        if j < d - 1:
+            strip.set_xticklabels([])
+        else:
+            strip.set_xlabel("normalized time t", fontsize="small")
+    handles = []
+    if top is not None:
+        handles.append(
+            Line2D(
+                [], [], color="black", lw=1.8, label=f"best of the generation: {rewards[top]:.4g}"
+            )
+        )
+    if best is not None:
+        handles.append(Line2D([], [], color="magenta", lw=1.8, label="best of the run"))
+    if handles:
+        ax.legend(handles=handles, loc="upper right", fontsize="x-small", framealpha=0.8)
+    cbar = ax.figure.colorbar(ScalarMappable(norm, cmap), ax=ax, fraction=0.05, pad=0.02)
+    cbar.set_label("reward", fontsize="small")
+
+
 def _draw_population(ax: Any, run: RunData, title: str) -> None:
-    scene = scene_of(run)
     pop = run.population
-    if pop is None or scene is None:
-        ax.text(0.5, 0.5, "no population or scene to draw", ha="center", transform=ax.transAxes)
+    if pop is None:
+        ax.text(0.5, 0.5, "no population saved", ha="center", transform=ax.transAxes)
         ax.set_title(title, fontsize="small")
         ax.set_axis_off()
         return
-    gen = int(pop["generation"])
-    title = f"{title} · generation {gen}"
-    if scene["kind"] == "bottles" and pop["executed"].shape[-1] == 2:
+    title = f"{title} · generation {int(pop['generation'])}"
+    scene = scene_of(run)
+    if scene is not None and scene["kind"] == "bottles" and pop["executed"].shape[-1] == 2:
         draw_bottle_population(ax, scene, pop, title)
-    elif scene["kind"] == "via":
+    elif scene is not None and scene["kind"] == "via":
         draw_via_point_population(ax, scene, pop, title)
+    else:  # any other task: the trajectories themselves
+        draw_trajectory_population(ax, pop, title, run.best)
 
 
 # ------------------------------------------------------------------------------- figures
@@ -409,8 +470,13 @@ def _draw_fidelity(ax: Any, algos: dict[str, list[RunData]], colors: dict[str, s
             drawn = True
     ax.set_xlim(left=0)
     ax.set_xlabel("rollouts")
-    ax.set_ylabel("decoded vs buffer trajectories\n(trajectory units; m for bottle tasks)")
-    ax.set_title("conditional fidelity (rcnmp_opt.rcnmp.diagnostics)", fontsize="small")
+    ax.set_ylabel("distance to the buffer's trajectories\nof that reward (trajectory units)")
+    ax.set_title(
+        "RC-NMP conditional fidelity: does the reward condition steer the model?\n"
+        "what the model decodes at a reward vs the tried trajectories of that reward "
+        "(lower: closer; docs/method.md)",
+        fontsize="x-small",
+    )
     ax.grid(alpha=0.3)
     if drawn:
         ax.set_ylim(bottom=0)
