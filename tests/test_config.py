@@ -101,3 +101,14 @@ def test_a_plain_config_documents_itself() -> None:
     assert dataclasses.is_dataclass(Tiny) and Tiny().replace(width=4).width == 4
     with pytest.raises(dataclasses.FrozenInstanceError):
         Tiny().width = 5  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+def test_a_value_of_the_wrong_type_is_refused_naming_the_setting(algo: str) -> None:
+    cls = get_algorithm(algo).config_class
+    for name in cls.setting_paths():
+        for value in ("abc", [1, "x"]):
+            with pytest.raises(ValueError, match=rf"^{name} must be"):
+                cls.from_overrides(None, **{name: value})
+    with pytest.raises(ValueError, match="population_size must be an integer, got 'abc'"):
+        cls.from_overrides(None, population_size="abc")

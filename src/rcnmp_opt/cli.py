@@ -17,6 +17,7 @@ when interrupted (a run folder can then be continued with ``--resume``).
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import json
 import math
@@ -25,6 +26,9 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from rcnmp_opt.core.checkpoint import CheckpointError
+from rcnmp_opt.running.evaluation import EvaluationError
 
 __all__ = [
     "ProgressBar",
@@ -36,6 +40,8 @@ __all__ = [
 ]
 
 PROG = "rcnmp-opt"
+MAX_SEEDS = 100_000
+"""Most seeds one ``compare`` takes (each is a run folder per algorithm and environment)."""
 
 
 class UsageError(ValueError):
@@ -70,9 +76,16 @@ def parse_seeds(text: str | int | Sequence[int]) -> list[int]:
                     a, b = int(lo), int(hi)
                     if b < a:
                         raise ValueError
+                    if b - a + 1 + len(seeds) > MAX_SEEDS:
+                        raise UsageError(
+                            f"seeds {text!r} are {b - a + 1 + len(seeds)} runs per algorithm "
+                            f"and environment; at most {MAX_SEEDS} in one sweep"
+                        )
                     seeds += list(range(a, b + 1))
                 else:
                     seeds.append(int(part))
+            except UsageError:
+                raise
             except ValueError:
                 raise UsageError(
                     f"bad seeds {text!r}: use a range like 0-4 or a list like 0,1,2"
@@ -104,6 +117,33 @@ def _env_dirname(env_id: str) -> str:
     which break scp and Windows paths) becomes ``_``. The real id stays in ``config.json``."""
     name = env_id.removeprefix("rcnmp/")
     return "".join(c if c.isalnum() or c in "._-" else "_" for c in name)
+
+
+def check_env_kwargs(env_id: str, kwargs: dict[str, Any], where: str = "--env-kwargs") -> None:
+    """Refuse keyword arguments the environment's constructor does not take, naming them and
+    the ones it does (a constructor with ``**kwargs`` takes anything)."""
+    import inspect
+
+    import gymnasium as gym
+
+    if not kwargs:
+        return
+    entry = env_spec(env_id).entry_point
+    try:
+        creator = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
+        params = inspect.signature(creator).parameters
+    except (ValueError, TypeError, ImportError, AttributeError):
+        return  # no signature to check against: the environment checks its own arguments
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return
+    unknown = sorted(set(kwargs) - set(params))
+    if unknown:
+        known = ", ".join(n for n in params if n not in ("self", "render_mode"))
+        raise UsageError(
+            f"{where}: {env_id} takes no argument {unknown[0]!r}"
+            + (f" (nor {', '.join(map(repr, unknown[1:]))})" if unknown[1:] else "")
+            + f"; it takes: {known}"
+        )
 
 
 def env_spec(env_id: str) -> Any:
@@ -248,8 +288,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.algo.strip().lower() not in ALGORITHMS:
         get_algorithm(args.algo)  # raises UnknownAlgorithmError naming the known ones
     env_spec(args.env)
+    if args.seed < 0:
+        raise UsageError(f"--seed must be a non-negative integer, got {args.seed}")
     workers = _check_workers(args.workers)
     env_kwargs = _json_object(args.env_kwargs, "--env-kwargs")
+    check_env_kwargs(args.env, env_kwargs)
     started = _connect_ray(args)
     try:
         bar = ProgressBar(f"{args.algo} {args.env} seed {args.seed}", disable=args.quiet)
@@ -270,6 +313,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     finally:
         _shutdown_ray(started)
     print_summary(result, args.quiet)
+    if result.evaluations and len(result.failures) >= result.evaluations:
+        first = result.failures[0]
+        print(
+            f"{PROG} run: error: every rollout failed (the first, candidate {first.candidate_id}: "
+            f"{first.error})",
+            file=sys.stderr,
+        )
+        return 1
     if args.plot:
         from rcnmp_opt.running.plotting import plot_dir
 
@@ -385,6 +436,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     for a, st in settings.items():
         check_settings(a, st)
     env_kwargs = _per_env_kwargs(dict(cfg.get("env_kwargs", {})), envs)
+    for env, kwargs in env_kwargs.items():
+        check_env_kwargs(env, kwargs, f"env_kwargs in {args.config}")
 
     out = Path(args.out)
     jobs = [
@@ -513,6 +566,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     if env_id is None:
         raise UsageError("give --env (or a run folder as --trajectory)")
     env_kwargs.update(_json_object(args.env_kwargs, "--env-kwargs"))
+    check_env_kwargs(env_id, env_kwargs)
     try:
         trajectory = np.load(traj_path, allow_pickle=False)
     except (OSError, ValueError) as exc:
@@ -699,22 +753,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``rcnmp-opt``; returns the exit status."""
-    from rcnmp_opt.core.checkpoint import CheckpointError
-    from rcnmp_opt.running.runner import EvaluationError
-
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if "" not in sys.path and os.getcwd() not in sys.path:
-        # as `python -m` does: a `module:Env-v0` id imports a module of the current folder
-        sys.path.insert(0, os.getcwd())
+    command = "run"
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        command = args.command
+        if "" not in sys.path and os.getcwd() not in sys.path:
+            # as `python -m` does: a `module:Env-v0` id imports a module of the current folder
+            sys.path.insert(0, os.getcwd())
         return int(args.func(args))
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted (continue a run folder with --resume)", file=sys.stderr)
         return 130
     except (UsageError, ValueError, FileExistsError, CheckpointError, EvaluationError) as exc:
-        print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{PROG} {command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a full disk, a folder we may not write: the run folder is whole
+        what = "the disk is full" if exc.errno == errno.ENOSPC else "cannot write or read a file"
+        print(f"{PROG} {command}: error: {what}: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

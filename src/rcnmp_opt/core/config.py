@@ -27,9 +27,11 @@ import inspect
 import itertools
 import math
 import textwrap
+import types
+import typing
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, Literal, TypeVar, Union
 
 import numpy as np
 
@@ -111,7 +113,89 @@ def config(cls: type[C]) -> type[C]:
     dc.__doc__ = (head + "\n\n" if head else "") + "Settings:\n" + "\n".join(lines)
     if any(_is_group(f.default) for f in dataclasses.fields(dc)):  # type: ignore[arg-type]
         _accept_flat_names(dc)
+    _check_types_first(dc)
     return dc
+
+
+# ---------------------------------------------------------------------------------- types
+
+
+def _type_ok(value: Any, hint: Any) -> bool:
+    """Whether ``value`` fits the annotation ``hint`` (the kinds configs use)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is Any:
+        return True
+    if origin in (Union, types.UnionType):
+        return any(_type_ok(value, a) for a in args)
+    if hint is type(None):
+        return value is None
+    if origin is Literal:
+        return any(value == a and type(value) is type(a) for a in args)
+    if hint is bool:
+        return isinstance(value, (bool, np.bool_))
+    if hint is int:
+        return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    if hint is float:
+        numeric = (int, float, np.integer, np.floating)
+        return isinstance(value, numeric) and not isinstance(value, (bool, np.bool_))
+    if hint is str:
+        return isinstance(value, str)
+    if origin is tuple:
+        if not isinstance(value, (tuple, list)):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_type_ok(v, args[0]) for v in value)
+        if len(value) != len(args):
+            return False
+        return all(_type_ok(v, a) for v, a in zip(value, args, strict=True))
+    if isinstance(hint, type):
+        return isinstance(value, hint)
+    return True  # anything else is the class's own check
+
+
+def _type_text(hint: Any) -> str:
+    """``hint`` in words, for error messages."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (Union, types.UnionType):
+        parts = [_type_text(a) for a in args if a is not type(None)]
+        return " or ".join(parts) + (" or None" if type(None) in args else "")
+    if origin is Literal:
+        return "one of " + ", ".join(map(repr, args))
+    plural = {bool: "true/false values", int: "integers", float: "numbers", str: "strings"}
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {plural.get(args[0], 'values')}"
+        if len(set(args)) == 1:
+            return f"a list of {len(args)} {plural.get(args[0], 'values')}"
+        return f"a list of {len(args)} values"
+    names = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+    return names.get(hint, getattr(hint, "__name__", str(hint)))
+
+
+def _check_types_first(cls: Any) -> None:
+    """Give ``cls`` a ``__post_init__`` that checks every field against its annotation (by the
+    user's name for it) before the class's own checks run: ``--set population_size=abc`` is
+    "population_size must be an integer", never a comparison of a string with a number."""
+    own = cls.__dict__.get("__post_init__")
+
+    def __post_init__(self: Any) -> None:
+        if type(self) is cls:  # once, in the most derived class
+            hints = typing.get_type_hints(type(self))
+            for f in dataclasses.fields(self):
+                value = getattr(self, f.name)
+                if f.name in hints and not _type_ok(value, hints[f.name]):
+                    raise ValueError(
+                        f"{_label(self, f.name)} must be {_type_text(hints[f.name])}, "
+                        f"got {value!r}"
+                    )
+        if own is not None:
+            own(self)
+        else:
+            parent = super(cls, self)
+            if hasattr(parent, "__post_init__"):
+                parent.__post_init__()
+
+    cls.__post_init__ = __post_init__
 
 
 def _accept_flat_names(cls: Any) -> None:
@@ -204,6 +288,9 @@ class SettingsGroup:
     :func:`config`). ``flat_names`` maps a field to its flat name where they differ."""
 
     flat_names: ClassVar[dict[str, str]] = {}
+
+    def __post_init__(self) -> None:
+        """Checks of a group's fields (none here)."""
 
 
 def _is_group(value: Any) -> bool:

@@ -1,0 +1,131 @@
+"""Bad command-line input is one ``rcnmp-opt <command>: error:`` line and exit 2, never a
+traceback; a run whose every rollout failed, or a full disk, exits non-zero with one line."""
+
+from __future__ import annotations
+
+import errno
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from rcnmp_opt.cli import main
+from rcnmp_opt.envs.bottle2d import BottlePassing2DEnv
+from rcnmp_opt.running import rundir
+
+ENV = "rcnmp/BottlePassing2D-v0"
+RUN = ["run", "--env", ENV, "--algo", "cmaes", "--budget", "20"]
+
+
+def _one_error_line(capsys: pytest.CaptureFixture[str], *needles: str) -> str:
+    err = capsys.readouterr().err.strip()
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("rcnmp-opt "), err
+    for needle in needles:
+        assert needle in err, err
+    return err
+
+
+@pytest.mark.parametrize(
+    ("argv", "needles"),
+    [
+        ([*RUN, "--env-kwargs", '{"radus": 0.1}'], ["takes no argument 'radus'", "radius"]),
+        ([*RUN, "--seed", "-1"], ["--seed must be a non-negative integer"]),
+        ([*RUN, "--set", "population_size=abc"], ["population_size must be an integer"]),
+        ([*RUN, "--set", "sigma0=[1, 2]"], ["sigma0 must be a number"]),
+        (
+            [
+                "run",
+                "--env",
+                ENV,
+                "--algo",
+                "rcnmp",
+                "--budget",
+                "20",
+                "--set",
+                "learning_rate=1e400",
+            ],
+            ["learning_rate must be a positive finite number"],
+        ),
+        ([*RUN, "--set", "no_such=1"], ["unknown setting 'no_such'"]),
+        (
+            [
+                "compare",
+                "--algos",
+                "cmaes",
+                "--envs",
+                ENV,
+                "--seeds",
+                "0-99999999999",
+                "--budget",
+                "20",
+            ],
+            ["at most 100000"],
+        ),
+    ],
+)
+def test_bad_input_is_one_error_line(
+    argv: list[str], needles: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main([*argv, "--out", str(tmp_path / "out"), "-q"]) == 2
+    _one_error_line(capsys, *needles)
+    assert not (tmp_path / "out").exists()
+
+
+def test_unknown_env_kwargs_in_a_compare_config_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    toml = tmp_path / "sweep.toml"
+    toml.write_text(
+        'algos = ["cmaes"]\nenvs = ["rcnmp/ViaPoints-v0"]\nbudget = 20\n'
+        '[env_kwargs."rcnmp/ViaPoints-v0"]\nnpoints = 3\n'
+    )
+    assert main(["compare", "--config", str(toml), "--out", str(tmp_path / "c"), "-q"]) == 2
+    _one_error_line(capsys, "takes no argument 'npoints'", "n_points", str(toml))
+
+
+class _AlwaysFails(BottlePassing2DEnv):
+    def _execute(self, trajectory):  # type: ignore[no-untyped-def]
+        raise RuntimeError("the simulator is down")
+
+    score = _execute  # the batched path fails the same way
+
+
+def test_a_run_in_which_every_rollout_failed_exits_non_zero(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    gym.register("rcnmp_test/AlwaysFails-v0", entry_point=_AlwaysFails)
+    try:
+        argv = ["run", "--env", "rcnmp_test/AlwaysFails-v0", "--algo", "cmaes", "--budget", "20"]
+        assert main([*argv, "--out", str(tmp_path / "f"), "-q"]) == 1
+    finally:
+        del gym.registry["rcnmp_test/AlwaysFails-v0"]
+    _one_error_line(capsys, "every rollout failed", "the simulator is down")
+
+
+def test_a_full_disk_is_one_line_and_the_folder_resumes(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "r"
+    calls = {"n": 0}
+    append = rundir.append_history
+
+    def full_after_two(folder: Path, row: dict) -> None:
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise OSError(errno.ENOSPC, "No space left on device", str(folder / "history.jsonl"))
+        append(folder, row)
+
+    monkeypatch.setattr(rundir, "append_history", full_after_two)
+    argv = ["run", "--env", ENV, "--algo", "cmaes", "--budget", "100", "--seed", "3"]
+    assert main([*argv, "--out", str(out), "-q"]) == 1
+    _one_error_line(capsys, "the disk is full")
+    monkeypatch.setattr(rundir, "append_history", append)
+    assert main([*argv, "--out", str(out), "-q", "--resume"]) == 0
+    assert main([*argv, "--out", str(tmp_path / "full"), "-q"]) == 0
+    rows = [json.loads(line) for line in (out / "history.jsonl").read_text().splitlines()]
+    full = [json.loads(line) for line in (tmp_path / "full/history.jsonl").read_text().splitlines()]
+    assert [{**r, "wall_time": 0} for r in rows] == [{**r, "wall_time": 0} for r in full]
+    assert np.array_equal(np.load(out / "best.npy"), np.load(tmp_path / "full/best.npy"))
