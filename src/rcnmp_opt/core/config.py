@@ -185,8 +185,7 @@ def _check_types_first(cls: Any) -> None:
                 value = getattr(self, f.name)
                 if f.name in hints and not _type_ok(value, hints[f.name]):
                     raise ValueError(
-                        f"{_label(self, f.name)} must be {_type_text(hints[f.name])}, "
-                        f"got {value!r}"
+                        f"{_label(self, f.name)} must be {_type_text(hints[f.name])}, got {value!r}"
                     )
         if own is not None:
             own(self)
