@@ -35,6 +35,7 @@ from rcnmp_opt.baselines._cnmp_net import (
 from rcnmp_opt.core.config import BaseConfig, config
 from rcnmp_opt.core.optimizer import BaseOptimizer, Evaluation, Proposal
 from rcnmp_opt.core.threads import torch_threads
+from rcnmp_opt.core.torch_safety import avoid_llvm_clash
 from rcnmp_opt.rcnmp.operators import smooth_noise
 
 __all__ = ["CNMP", "CNMPConfig"]
@@ -164,6 +165,7 @@ class CNMP(BaseOptimizer):
             c.min_std,
             generator=self.torch_rng,
         )
+        avoid_llvm_clash()  # Adam imports torch._dynamo (and triton): see core/torch_safety.py
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=c.learning_rate)
         self.start = self.initial_trajectories[0, 0].copy()
         self._added = np.zeros((0, self.horizon, self.dim))

@@ -61,6 +61,7 @@ from rcnmp_opt.baselines._cnmp_net import (
 from rcnmp_opt.core.basis import RBFBasis
 from rcnmp_opt.core.config import BaseConfig, config
 from rcnmp_opt.core.optimizer import BaseOptimizer, Evaluation, Proposal
+from rcnmp_opt.core.torch_safety import avoid_llvm_clash
 
 __all__ = ["PPO", "PPOConfig"]
 
@@ -199,6 +200,7 @@ class PPO(BaseOptimizer):
         self.n_params = self.basis.n_params(self.dim)
         obs = (0.0,) if c.observation is None else c.observation
         self._obs = np.asarray(obs, dtype=np.float32)
+        avoid_llvm_clash()  # SB3 builds an Adam, which imports triton: core/torch_safety.py
         with self._sb3_random_state():
             self.model = SB3PPO(
                 "MlpPolicy",

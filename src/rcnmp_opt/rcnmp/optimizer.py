@@ -30,6 +30,7 @@ import torch
 
 from rcnmp_opt.core.optimizer import BaseOptimizer, Evaluation, Proposal
 from rcnmp_opt.core.threads import torch_threads
+from rcnmp_opt.core.torch_safety import avoid_llvm_clash
 from rcnmp_opt.rcnmp.config import RCNMPConfig
 from rcnmp_opt.rcnmp.model import RCNMP, init_weights, sample_batch
 from rcnmp_opt.rcnmp.operators import crossover_latents, draw_cuts, smooth_noise
@@ -103,6 +104,7 @@ class RCNMPOptimizer(BaseOptimizer):
         self.model = model.to_empty(device="cpu")
         init_weights(self.model, self.torch_rng)
         self.model.to(self.device)
+        avoid_llvm_clash()  # Adam imports torch._dynamo (and triton): see core/torch_safety.py
         # fused: one kernel for all parameters (the per-tensor loop was a fifth of a step on CPU)
         self._adam = torch.optim.Adam(
             self.model.parameters(), lr=c.training.learning_rate, fused=True
