@@ -1,22 +1,26 @@
-"""Scale figures (issue 6): parallel rollouts on the UR10, Ray's overhead, RC-NMP's own cost.
+"""Scale figures: a whole UR10 command with 1 and 2 workers, parallel rollouts, RC-NMP's cost.
 
+0. The whole command a user types, ``rcnmp-opt run --env rcnmp/BottlePassingUR10-v0 --algo
+   cmaes --budget 400 --seed 0 --workers W`` (start-up, imports and worker start included),
+   for ``--workers 1`` and ``--workers 2`` (and ``--backend ray --workers 2`` with the ray
+   extra), run alternately ``--command-repeats`` times in one call: each wall time, the
+   medians and their ratio (target: 2 workers at least 1.5x faster), and a check that every
+   history is identical (``wall_time`` aside).
 1. ``rcnmp/BottlePassingUR10-v0``, 80 rollouts (2 generations of 40 CMA-ES candidates): the wall
    time in this process, with 1 and 2 process workers and with 2 Ray actors, each already
    started (steady state: the evaluation of 80 candidates, median of ``--repeats``), and the
    end-to-end time of ``optimize`` (pool or actors started inside it). Prints the 1-worker /
-   2-worker ratio (target 1.6x or better on 2 cores) and Ray's overhead against the pool.
+   2-worker ratio and Ray's overhead against the pool.
 2. RC-NMP on ``rcnmp/BottlePassing2D-v0`` (default settings): per generation, the optimizer's
    time (``ask`` + ``tell``, training included) against the rollout time (the batched ``score``
    the runner uses in one process, and one ``reset`` + ``step`` per candidate), and their ratio.
 
-    .venv/bin/python benchmarks/bench_scale.py [--repeats 3] [--generations 6] [--no-ray]
+    .venv/bin/python benchmarks/bench_scale.py [--command-repeats 5] [--repeats 3]
+        [--generations 6] [--no-ray] [--only-command]
 
 Every backend gives the same outcomes (checked here); only the time differs. On a shared
-machine the parallel wall times depend on the load, printed first, and on the scheduler: with
-Linux's autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled``) the CPU is shared
-per session, so a process pool (in this session) gains nothing while other sessions keep the
-cores busy, and Ray's actors (children of the raylet, a session of their own) get a share of
-their own. The CPU seconds per rollout (this process + its workers, from ``/proc``) do not depend
+machine the parallel wall times depend on the load, printed first and last: measure on an idle
+machine. The CPU seconds per rollout (this process + its workers, from ``/proc``) do not depend
 on the load: ``2 x serial CPU / pool CPU`` is the speed-up two idle cores would give.
 """
 
@@ -25,7 +29,6 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import math
-import multiprocessing
 import os
 import statistics
 import time
@@ -40,7 +43,13 @@ import rcnmp_opt  # noqa: F401  (registers the environments)
 from rcnmp_opt import RCNMPOptimizer
 from rcnmp_opt.core.optimizer import Candidate
 from rcnmp_opt.core.rollout import rollout
-from rcnmp_opt.running.evaluation import EnvSpec, Evaluator, Outcome, _worker_init
+from rcnmp_opt.running.evaluation import (
+    EnvSpec,
+    Evaluator,
+    Outcome,
+    _worker_init,
+    process_context,
+)
 from rcnmp_opt.running.runner import optimize
 
 UR10 = "rcnmp/BottlePassingUR10-v0"
@@ -120,10 +129,9 @@ def bench_ur10(budget: int, repeats: int, use_ray: bool) -> None:
     serial(gens[0][:2], [0, 0])  # warm
     results["workers=1 (in process)"] = _time_evaluator(serial, gens, repeats, [])
     for workers in (1, 2):
-        # A pool built as the runner builds its own (forkserver, env built once per worker).
-        ctx = multiprocessing.get_context("forkserver")
+        # A pool built as the runner builds its own (one start method, env built once per worker).
         executor = ProcessPoolExecutor(
-            workers, mp_context=ctx, initializer=_worker_init, initargs=(spec,)
+            workers, mp_context=process_context(), initializer=_worker_init, initargs=(spec,)
         )
         try:
             pool = Evaluator(env, spec, executor, 1)
@@ -203,6 +211,50 @@ def bench_ur10(budget: int, repeats: int, use_ray: bool) -> None:
         ray.shutdown()
 
 
+def bench_command(repeats: int, use_ray: bool) -> None:
+    """The whole ``rcnmp-opt run`` command, alternating the variants ``repeats`` times."""
+    import json
+    import shutil
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    base = [sys.executable, "-m", "rcnmp_opt.cli", "run", "--env", UR10, "--algo", "cmaes"]
+    base += ["--budget", "400", "--seed", "0", "-q"]
+    variants = {"--workers 1": ["--workers", "1"], "--workers 2": ["--workers", "2"]}
+    if use_ray:
+        variants["--backend ray --workers 2"] = ["--backend", "ray", "--workers", "2"]
+    times: dict[str, list[float]] = {name: [] for name in variants}
+    histories: dict[str, list[dict[str, Any]]] = {}
+    scratch = Path(tempfile.mkdtemp(prefix="bench-scale-"))
+    try:
+        for k in range(repeats):
+            for name, extra in variants.items():
+                out = scratch / f"{k}-{len(times[name])}-{name.split()[-1]}"
+                start = time.perf_counter()
+                subprocess.run([*base, *extra, "--out", str(out)], check=True)
+                times[name].append(time.perf_counter() - start)
+                rows = [json.loads(x) for x in (out / "history.jsonl").read_text().splitlines()]
+                histories.setdefault(name, [{**r, "wall_time": None} for r in rows])
+                assert histories[name] == [{**r, "wall_time": None} for r in rows]
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    same = all(h == histories["--workers 1"] for h in histories.values())
+    print(f"\n[0] rcnmp-opt run --env {UR10} --algo cmaes --budget 400 --seed 0 (whole command)")
+    print(f"    alternating, {repeats} times each:")
+    for name, ts in times.items():
+        print(f"      {name:<26} " + "  ".join(f"{t:5.2f}" for t in ts) + f"   median "
+              f"{statistics.median(ts):5.2f} s")  # fmt: skip
+    w1, w2 = statistics.median(times["--workers 1"]), statistics.median(times["--workers 2"])
+    print(f"    --workers 2 vs --workers 1: {w1 / w2:.2f}x faster (target >= 1.5x)")
+    if use_ray:
+        ray_t = statistics.median(times["--backend ray --workers 2"])
+        print(f"    Ray (2 actors) vs --workers 1: {w1 / ray_t:.2f}x")
+    print(f"    histories identical across variants: {'yes' if same else 'NO'}")
+    assert same, "histories differ between --workers 1, --workers 2 and Ray"
+
+
 def bench_rcnmp(generations: int) -> None:
     env = gym.make(BOTTLE2D)
     opt = RCNMPOptimizer.from_env(env, seed=0)
@@ -224,7 +276,7 @@ def bench_rcnmp(generations: int) -> None:
     c = opt.config
     print(
         f"\n[2] RC-NMP on {BOTTLE2D}: population {c.population_size}, train_steps "
-        f"{c.train_steps} (first {c.train_steps_first}), device {opt.device}"
+        f"{c.training.steps} (first {c.training.steps_first}), device {opt.device}"
     )
     print("    generation   ask+tell   batched score   ratio   one-by-one rollouts   ratio")
     for g, t_opt, t_batch, t_each in rows:
@@ -248,11 +300,15 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--generations", type=int, default=6)
     parser.add_argument("--no-ray", action="store_true", help="skip the Ray figures")
+    parser.add_argument("--command-repeats", type=int, default=5, help="whole commands, each")
+    parser.add_argument("--only-command", action="store_true", help="only [0]")
     args = parser.parse_args()
     use_ray = not args.no_ray and importlib.util.find_spec("ray") is not None
     print(f"machine: {_load()}")
-    bench_ur10(args.budget, args.repeats, use_ray)
-    bench_rcnmp(args.generations)
+    bench_command(args.command_repeats, use_ray)
+    if not args.only_command:
+        bench_ur10(args.budget, args.repeats, use_ray)
+        bench_rcnmp(args.generations)
     print(f"\nmachine after: {_load()}")
 
 
