@@ -355,3 +355,30 @@ def test_crossover_mutation_scales_only_the_childrens_noise() -> None:
     assert np.abs(children[1.0] - children[0.0]).max() > 1e-3
     # the same normal draws scaled: the half-noise children lie halfway
     np.testing.assert_allclose(children[0.5], 0.5 * (children[0.0] + children[1.0]), atol=1e-12)
+
+
+def test_original_training_budget_presets_train_the_notebooks_samples_per_generation() -> None:
+    # The authors' notebooks: single-sample Adam steps at 1e-4, 200k a generation on the bottle
+    # task and 100k on via points, 50k from generation 5 on.
+    facts = {"paper": (200_000, 50_000), "via_points_paper": (100_000, 50_000)}
+    for name, (early, late) in facts.items():
+        make = getattr(RCNMPConfig, name)
+        literal, batched, fast = make(training="literal"), make(training="original"), make()
+        for g in range(12):
+            want = early if g < 5 else late
+            assert literal.training.samples_after(g) == want
+            assert abs(batched.training.samples_after(g) - want) < batched.training.batch_size
+        assert literal.training.batch_size == 1 and literal.training.learning_rate == 1e-4
+        assert batched.training.learning_rate == pytest.approx(1e-4 * 32**0.5)
+        # only the training differs from the package's fast preset
+        diff = {k for k, v in batched.flat().items() if fast.flat()[k] != v}
+        assert diff <= {"batch_size", "learning_rate", "train_steps_first", "train_steps",
+                        "train_steps_late", "train_late_generation"}  # fmt: skip
+    with pytest.raises(ValueError, match="training must be one of"):
+        RCNMPConfig.paper(training="slow")
+
+
+def test_the_late_training_budget_applies_from_its_generation() -> None:
+    opt = _told(train_steps_first=7, train_steps=5, train_steps_late=2, train_late_generation=3,
+                generations=5)  # fmt: skip
+    assert opt.trained_steps == 7 + 5 + 5 + 2 + 2

@@ -9,8 +9,11 @@ its training (:class:`TrainingSettings`), how the population is drawn from it
 
 Presets (:data:`PRESETS`): ``"bottle"`` (the defaults: RC-NMP+ on the bottle-passing settings),
 ``"via_points"`` (RC-NMP+ on the via-point settings), ``"paper"`` and ``"via_points_paper"``
-(the published method, paper section IV, with this package's mini-batched training). The
-RC-NMP+ changes and their ablation are described in ``docs/method.md``.
+(the published method, paper section IV, with this package's mini-batched training), and the
+published method at the authors' training budget: ``"paper-original"`` /
+``"via_points_paper-original"`` (their samples per generation, in mini-batches) and
+``"-literal"`` (their single-sample steps). The RC-NMP+ changes and their ablation are
+described in ``docs/method.md``; reproducing the paper in ``docs/reproducing.md``.
 
 >>> c = RCNMPConfig()
 >>> c.model.latent_dim, RCNMPConfig.preset("via_points").model.latent_dim
@@ -42,6 +45,7 @@ from rcnmp_opt.rcnmp.strategies import (
 
 __all__ = [
     "PRESETS",
+    "TRAINING_BUDGETS",
     "ModelSettings",
     "MutationSettings",
     "PopulationSettings",
@@ -97,6 +101,8 @@ class TrainingSettings(SettingsGroup):
     flat_names: ClassVar[dict[str, str]] = {
         "steps_first": "train_steps_first",
         "steps": "train_steps",
+        "steps_late": "train_steps_late",
+        "late_generation": "train_late_generation",
         "elite_share": "train_elite_share",
         "normalization": "normalize_trajectories",
         "normalization_floor": "normalize_floor",
@@ -116,6 +122,10 @@ class TrainingSettings(SettingsGroup):
     """Adam steps after the first generation (from scratch)."""
     steps: int = 200
     """Adam steps after every later generation (warm start)."""
+    steps_late: int | None = None
+    """Adam steps after every generation from ``late_generation`` on (None: ``steps``)."""
+    late_generation: int = 5
+    """The first generation whose training uses ``steps_late`` (0-based; paper: 5)."""
     reward_condition: Literal["value", "rank"] = "rank"
     """The network's reward input: the reward mapped onto [0, 1] ("value", paper) or its rank."""
     elite_share: float = 0.5
@@ -132,10 +142,25 @@ class TrainingSettings(SettingsGroup):
         check_number(self, "learning_rate", positive=True)
         check_int(self, "steps_first", 0)
         check_int(self, "steps", 0)
+        check_int(self, "steps_late", 0, optional=True)
+        check_int(self, "late_generation", 1)
         check_choice(self, "reward_condition", REWARD_CONDITIONS)
         check_fraction(self, "elite_share")
         check_choice(self, "normalization", NORMALIZATIONS)
         check_number(self, "normalization_floor", positive=True)
+
+    def steps_after(self, generation: int, first: bool = False) -> int:
+        """Adam steps of the training after generation ``generation`` (0-based) completes;
+        ``first``: the model's first training (from scratch)."""
+        if first or generation == 0:
+            return self.steps_first
+        if self.steps_late is not None and generation >= self.late_generation:
+            return self.steps_late
+        return self.steps
+
+    def samples_after(self, generation: int) -> int:
+        """Training samples (steps x batch) after generation ``generation``."""
+        return self.steps_after(generation) * self.batch_size
 
 
 @config
@@ -316,10 +341,11 @@ class RCNMPConfig(BaseConfig):
         return cls.preset("bottle", **overrides)
 
     @classmethod
-    def paper(cls, **overrides: Any) -> RCNMPConfig:
-        """The published method with the bottle-passing settings (paper IV.C), trained in
-        mini-batches."""
-        return cls.preset("paper", **overrides)
+    def paper(cls, training: str = "fast", **overrides: Any) -> RCNMPConfig:
+        """The published method with the bottle-passing settings (paper IV.C); ``training``:
+        this package's mini-batched budget (``"fast"``), the authors' samples per generation in
+        mini-batches (``"original"``) or their single-sample steps (``"literal"``)."""
+        return cls.preset(_training_preset("paper", training), **overrides)
 
     @classmethod
     def via_points(cls, **overrides: Any) -> RCNMPConfig:
@@ -327,14 +353,20 @@ class RCNMPConfig(BaseConfig):
         return cls.preset("via_points", **overrides)
 
     @classmethod
-    def via_points_paper(cls, **overrides: Any) -> RCNMPConfig:
-        """The published method with the via-point settings (paper IV.B), trained in
-        mini-batches."""
-        return cls.preset("via_points_paper", **overrides)
+    def via_points_paper(cls, training: str = "fast", **overrides: Any) -> RCNMPConfig:
+        """The published method with the via-point settings (paper IV.B); ``training`` as for
+        :meth:`paper`."""
+        return cls.preset(_training_preset("via_points_paper", training), **overrides)
 
     def mutation_scale(self, generation: int) -> float:
         """The scheduled mutation noise at ``generation`` (paper, bottle)."""
         return self.mutation.scheduled(generation)
+
+
+def _training_preset(name: str, training: str) -> str:
+    if training not in TRAINING_BUDGETS:
+        raise ValueError(f"training must be one of {TRAINING_BUDGETS}, got {training!r}")
+    return name if training == "fast" else f"{name}-{training}"
 
 
 _GROUPS = {
@@ -411,6 +443,37 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     "via_points_paper": {**_PAPER, **_VIA_POINTS},
 }
+
+# The authors' training budget per generation (their notebooks): single-sample Adam steps at
+# 1e-4, 200k a generation on the bottle task and 100k on via points, 50k from generation 5 on.
+# "literal" is that; "original" is the same number of samples a generation in mini-batches of
+# 32, the step size scaled by sqrt(32) (Adam's square-root scaling rule, Malladi et al. 2022).
+_BATCH = 32
+_ORIGINAL_LR = 1e-4
+_ORIGINAL_SAMPLES = {"paper": (200_000, 50_000), "via_points_paper": (100_000, 50_000)}
+for _name, (_early, _late) in _ORIGINAL_SAMPLES.items():
+    PRESETS[f"{_name}-literal"] = {
+        **PRESETS[_name],
+        "batch_size": 1,
+        "learning_rate": _ORIGINAL_LR,
+        "train_steps_first": _early,
+        "train_steps": _early,
+        "train_steps_late": _late,
+        "train_late_generation": 5,
+    }
+    PRESETS[f"{_name}-original"] = {
+        **PRESETS[_name],
+        "batch_size": _BATCH,
+        "learning_rate": _ORIGINAL_LR * _BATCH**0.5,
+        "train_steps_first": _early // _BATCH,
+        "train_steps": _early // _BATCH,
+        "train_steps_late": _late // _BATCH,
+        "train_late_generation": 5,
+    }
+TRAINING_BUDGETS = ("fast", "original", "literal")
+"""``paper(training=...)``: this package's mini-batched budget ("fast", about a second a
+generation), the authors' number of samples a generation in mini-batches ("original"), or their
+single-sample steps ("literal", hours a run on a CPU)."""
 """Preset name -> flat overrides of the defaults (``docs/method.md`` says why each differs)."""
 
 RCNMPConfig.presets = PRESETS
