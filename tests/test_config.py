@@ -58,6 +58,7 @@ def test_presets_are_data_and_chosen_explicitly() -> None:
             "paper",
             "via_points",
             "via_points_paper",
+            *(f"{p}-{t}" for p in ("paper", "via_points_paper") for t in ("original", "literal")),
         }
     )
     for name, overrides in PRESETS.items():

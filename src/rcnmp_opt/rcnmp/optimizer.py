@@ -284,7 +284,7 @@ class RCNMPOptimizer(BaseOptimizer):
             return
         t = self.config.training
         with torch_threads(self.config.num_threads):  # 8. train
-            self._train(t.steps if self.is_trained else t.steps_first)
+            self._train(t.steps_after(self.generation, first=not self.is_trained))
 
     def _store(self, batch: list[Evaluation]) -> None:
         """Add a told generation to the buffer; failed rollouts are never trained on, and the
