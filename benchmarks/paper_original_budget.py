@@ -1,0 +1,290 @@
+"""The published method at the authors' training budget: does it reproduce the paper's numbers?
+
+The paper presets (``RCNMPConfig.paper()``, ``via_points_paper()``) train about thirty times
+fewer samples per generation than the authors' notebooks. This script runs the published method
+with the notebooks' number of samples per generation (preset ``paper-original`` /
+``via_points_paper-original``: mini-batches of 32 at step size 1e-4 x sqrt(32); ``docs/method.md``)
+beside the package's fast preset, on the paper's experiments:
+
+- IV.C, ``rcnmp/BottlePassing2D-v0``, ``--seeds`` seeds (default 20), 400 rollouts: runs
+  succeeding within 400 rollouts (the paper: 48 of 50 within 10 generations of 40), median
+  rollouts to the first success, final best reward;
+- IV.B, ``rcnmp/ViaPoints-v0`` with 2 and 3 points, ``--tasks`` tasks each (default 10), 300
+  rollouts, with and without crossover: error per point after 300 rollouts and after 100 (the
+  paper: crossover speeds up the early phase; "perfect trajectories" for few points).
+
+``--variants a,b`` adds one-at-a-time changes on top of the original-budget preset (see
+:data:`VARIANTS`) to find what a gap depends on. Every run is a sweep job (reused when finished,
+resumed when killed: ``docs/benchmarks.md``). Writes ``summary.md``, ``summary.csv``,
+``ivc_curve.png`` and ``ivb_curve.png`` under ``--out``; run folders under ``<out>/runs/``
+(git-ignored).
+
+    .venv/bin/python benchmarks/paper_original_budget.py --jobs 2           # 20 seeds, 2 x 10 tasks
+    .venv/bin/python benchmarks/paper_original_budget.py --seeds 4 --tasks 2 --jobs 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from _common import (
+    Method,
+    command_line,
+    figure,
+    machine_line,
+    plot_band,
+    run_jobs,
+    save_png,
+    standard_error,
+    write_csv,
+)
+
+from rcnmp_opt.running.results import best_curve
+from rcnmp_opt.running.rundir import load_run
+
+BOTTLE, VIA = "rcnmp/BottlePassing2D-v0", "rcnmp/ViaPoints-v0"
+BOTTLE_BUDGET, VIA_BUDGET, EARLY = 400, 300, 100
+
+IVC: dict[str, Method] = {
+    "fast": Method("paper preset (package budget)", "rcnmp", preset="paper"),
+    "original": Method("paper preset, original budget", "rcnmp", preset="paper-original"),
+}
+IVB: dict[str, Method] = {
+    "fast": Method("paper preset (package budget)", "rcnmp", preset="via_points_paper"),
+    "original": Method(
+        "paper preset, original budget", "rcnmp", preset="via_points_paper-original"
+    ),
+    "original-no-crossover": Method(
+        "original budget, w/o crossover",
+        "rcnmp",
+        {"crossover": False},
+        preset="via_points_paper-original",
+    ),
+}
+VARIANTS: dict[str, dict[str, Any]] = {
+    "lr-1e-4": {"learning_rate": 1e-4},
+    "batch-128": {"batch_size": 128, "learning_rate": 1e-4 * 128**0.5},
+    "all-targets": {"n_targets": 200},
+    "keep-all-new": {"replay_keep_random": None},
+}
+"""One-at-a-time changes to the original-budget preset (``--variants``), by name."""
+
+
+def _jobs(
+    args: argparse.Namespace, variants: Sequence[str]
+) -> tuple[list[tuple[str, Any]], list[tuple[str, Any]]]:
+    out = Path(args.out) / "runs"
+    ivc = [
+        (key, m.job(BOTTLE, s, BOTTLE_BUDGET, out / "ivc" / key / f"seed{s}"))
+        for key, m in IVC.items()
+        for s in range(args.seeds)
+    ]
+    for name in variants:
+        m = Method(f"original budget, {name}", "rcnmp", VARIANTS[name], preset="paper-original")
+        ivc += [
+            (f"original+{name}", m.job(BOTTLE, s, BOTTLE_BUDGET, out / "ivc" / name / f"seed{s}"))
+            for s in range(min(args.seeds, args.variant_seeds))
+        ]
+    ivb = [
+        (
+            key,
+            m.job(VIA, k, VIA_BUDGET, out / "ivb" / key / f"n{n}" / f"task{k}", {"n_points": n}),
+        )
+        for key, m in IVB.items()
+        for n in (2, 3)
+        for k in range(args.tasks)
+    ]
+    return ivc, ivb
+
+
+def _describe(row: dict[str, Any]) -> str:
+    n = row["env_kwargs"].get("n_points")
+    if n is None:
+        fs = row["first_success"]
+        return f"IV.C {row['key']:26s} seed {row['seed']}: " + (
+            "no success" if fs is None else f"first success after {fs}"
+        )
+    return f"IV.B {row['key']:26s} n={n} task {row['seed']}: error {-row['best_reward'] / n:.4f}"
+
+
+def _error_at(run: Any, rollouts: int, n_points: int) -> float:
+    x, y = best_curve(run)
+    return float(-y[np.searchsorted(x, rollouts, side="right") - 1] / n_points)
+
+
+def _pm(values: Sequence[float], digits: int = 4) -> str:
+    se = standard_error(values)
+    return f"{np.mean(values):.{digits}f}" + ("" if math.isnan(se) else f" ± {se:.{digits}f}")
+
+
+def summarize(ivc: list[dict[str, Any]], ivb: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (experiment, method[, number of points])."""
+    table = []
+    for key in dict.fromkeys(r["key"] for r in ivc):
+        sel = [r for r in ivc if r["key"] == key]
+        firsts = [r["first_success"] for r in sel if r["first_success"] is not None]
+        table.append(
+            {
+                "experiment": "IV.C",
+                "method": key,
+                "label": sel[0]["label"],
+                "n_points": "",
+                "runs": len(sel),
+                "successes": len(firsts),
+                "median_first_success": statistics.median(firsts) if firsts else None,
+                "final": float(np.mean([r["best_reward"] for r in sel])),
+                "final_se": standard_error([r["best_reward"] for r in sel]),
+                "early": None,
+                "early_se": None,
+                "seconds": float(np.mean([r["seconds"] for r in sel])),
+            }
+        )
+    for key in dict.fromkeys(r["key"] for r in ivb):
+        for n in (2, 3):
+            sel = [r for r in ivb if r["key"] == key and r["env_kwargs"]["n_points"] == n]
+            final = [-r["best_reward"] / n for r in sel]
+            early = [_error_at(load_run(r["out"], population=False), EARLY, n) for r in sel]
+            table.append(
+                {
+                    "experiment": "IV.B",
+                    "method": key,
+                    "label": sel[0]["label"],
+                    "n_points": n,
+                    "runs": len(sel),
+                    "successes": sum(e <= 0.01 for e in final),
+                    "median_first_success": None,
+                    "final": float(np.mean(final)),
+                    "final_se": standard_error(final),
+                    "early": float(np.mean(early)),
+                    "early_se": standard_error(early),
+                    "seconds": float(np.mean([r["seconds"] for r in sel])),
+                }
+            )
+    return table
+
+
+def markdown(table: list[dict[str, Any]], command: str, wall: float, reused: int) -> str:
+    lines = [
+        "# The published method at the authors' training budget",
+        "",
+        f"Command: `{command}`  ",
+        f"{machine_line()}; wall time {wall / 60:.1f} min ({reused} runs reused). Original "
+        "budget: the notebooks' training samples per generation (200k bottle, 100k via points, "
+        "50k from generation 5 on) in mini-batches of 32 at step size 1e-4 x sqrt(32).",
+        "",
+        "IV.C, BottlePassing2D, 400 rollouts (the paper: 48 of 50 runs succeed within 10 "
+        "generations of 40):",
+        "",
+        "| method | runs | successes within 400 | median rollouts to first success "
+        "| final best reward (mean ± s.e.) | s per run |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for t in (t for t in table if t["experiment"] == "IV.C"):
+        med = "—" if t["median_first_success"] is None else f"{t['median_first_success']:g}"
+        final = f"{t['final']:.3f}" + (
+            "" if math.isnan(t["final_se"]) else f" ± {t['final_se']:.3f}"
+        )
+        lines.append(
+            f"| {t['label']} | {t['runs']} | {t['successes']} | {med} | {final} "
+            f"| {t['seconds']:.0f} |"
+        )
+    lines += [
+        "",
+        "IV.B, via points, error per point (mean ± s.e. over tasks; successes: at most 0.01), "
+        f"after {EARLY} and {VIA_BUDGET} rollouts (the paper: crossover speeds up the early "
+        "phase):",
+        "",
+        f"| method | points | tasks | after {EARLY} | after {VIA_BUDGET} | successes | s per run |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for t in (t for t in table if t["experiment"] == "IV.B"):
+        early = f"{t['early']:.4f}" + (
+            "" if math.isnan(t["early_se"]) else f" ± {t['early_se']:.4f}"
+        )
+        final = f"{t['final']:.4f}" + (
+            "" if math.isnan(t["final_se"]) else f" ± {t['final_se']:.4f}"
+        )
+        lines.append(
+            f"| {t['label']} | {t['n_points']} | {t['runs']} | {early} | {final} "
+            f"| {t['successes']}/{t['runs']} | {t['seconds']:.0f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot(ivc: list[dict[str, Any]], ivb: list[dict[str, Any]], out: Path) -> None:
+    fig, axes = figure((6.0, 4.2))
+    ax = axes[0, 0]
+    for i, key in enumerate(dict.fromkeys(r["key"] for r in ivc)):
+        sel = [r for r in ivc if r["key"] == key]
+        curves = [best_curve(load_run(r["out"], population=False)) for r in sel]
+        plot_band(ax, curves, f"{sel[0]['label']} ({len(sel)} seeds)", f"C{i}", lw=1.8)
+    ax.set_xlabel("rollouts")
+    ax.set_ylabel("best reward so far")
+    ax.set_title("IV.C BottlePassing2D: mean ± s.e.", fontsize="medium")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    save_png(fig, out / "ivc_curve.png")
+    fig, axes = figure((6.0, 4.2))
+    ax = axes[0, 0]
+    ax.set_yscale("log")
+    for i, key in enumerate(dict.fromkeys(r["key"] for r in ivb)):
+        sel = [r for r in ivb if r["key"] == key]
+        curves = []
+        for r in sel:
+            x, y = best_curve(load_run(r["out"], population=False))
+            curves.append((x, -y / r["env_kwargs"]["n_points"]))
+        plot_band(ax, curves, f"{sel[0]['label']} ({len(sel)} tasks)", f"C{i}", lw=1.8)
+    ax.set_xlabel("rollouts")
+    ax.set_ylabel("error per point, best so far (log)")
+    ax.set_title("IV.B via points, 2 and 3 points: mean ± s.e.", fontsize="medium")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    save_png(fig, out / "ivb_curve.png")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seeds", type=int, default=20, help="IV.C seeds (default 20)")
+    p.add_argument("--tasks", type=int, default=10, help="IV.B tasks per number of points")
+    p.add_argument("--variants", default="", help=f"one-at-a-time changes: {','.join(VARIANTS)}")
+    p.add_argument("--variant-seeds", type=int, default=5, help="IV.C seeds of each variant")
+    p.add_argument("--jobs", type=int, default=1, help="runs in parallel")
+    p.add_argument("--keep", action="store_true", help="reuse runs made by other package code")
+    p.add_argument("--out", default="benchmarks/results/original_budget")
+    args = p.parse_args(argv)
+    variants = [v for v in args.variants.split(",") if v]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
+    ivc_jobs, ivb_jobs = _jobs(args, variants)
+    start = time.perf_counter()
+    rows = run_jobs([*ivc_jobs, *ivb_jobs], describe=_describe, parallel=args.jobs, keep=args.keep)
+    wall = time.perf_counter() - start
+    for row, (_, job) in zip(rows, [*ivc_jobs, *ivb_jobs], strict=True):
+        row["out"] = job.out
+    ivc, ivb = rows[: len(ivc_jobs)], rows[len(ivc_jobs) :]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    table = summarize(ivc, ivb)
+    write_csv(table, out / "summary.csv")
+    text = markdown(table, command_line("paper_original_budget.py", argv), wall,
+                    sum(r["reused"] for r in rows))  # fmt: skip
+    (out / "summary.md").write_text(text)
+    plot(ivc, ivb, out)
+    print()
+    print(text, end="")
+    for name in ("summary.md", "summary.csv", "ivc_curve.png", "ivb_curve.png"):
+        print(f"wrote {out / name}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
