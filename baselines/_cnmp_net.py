@@ -27,6 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from rcnmp_opt.core.optimizer import check_torch_optimizer_state
+
 __all__ = [
     "CNMPBatch",
     "CNMPNet",
@@ -284,7 +286,9 @@ def optimizer_state(optimizer: torch.optim.Optimizer) -> dict[str, Any]:
 
 
 def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict[str, Any]) -> None:
-    """The inverse of :func:`optimizer_state`."""
+    """The inverse of :func:`optimizer_state`; ``ValueError`` for tensors of other shapes than
+    their parameters (see :func:`~rcnmp_opt.core.optimizer.check_torch_optimizer_state`)."""
+    check_torch_optimizer_state(optimizer, state)
     optimizer.load_state_dict(
         {
             "state": {int(k): v for k, v in state["state"].items()},

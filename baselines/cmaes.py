@@ -463,12 +463,26 @@ class _Decoder:
         raise CheckpointError(f"{where}: unknown CMAES state node type {kind!r}")
 
     def _array(self, node: dict[str, Any], where: str) -> np.ndarray:
+        # Shapes are checked against the stored data before anything is made from them: an
+        # array has exactly its stored elements, a view no more elements than its base holds.
+        if not isinstance(node["shape"], list) or len(node["shape"]) > 32:
+            raise CheckpointError(f"{where}: an array shape of more than 32 dimensions")
         shape = tuple(int(n) for n in node["shape"])
+        if any(n < 0 for n in shape):
+            raise CheckpointError(f"{where}: a negative array dimension in {shape}")
+        size = math.prod(shape)
         if node["t"] == "view":
             base = self(node["base"], _MISSING, where)
             if type(base) is not np.ndarray or node["dtype"] not in _DTYPES:
                 raise CheckpointError(f"{where}: a view of something other than an array")
+            if size * np.dtype(node["dtype"]).itemsize > base.nbytes:
+                raise CheckpointError(
+                    f"{where}: a view of shape {shape} holds more elements than its base of "
+                    f"{base.nbytes} bytes"
+                )
             strides = tuple(int(n) for n in node["strides"])
+            if len(strides) != len(shape):
+                raise CheckpointError(f"{where}: a view of shape {shape} with strides {strides}")
             # numpy checks that the view lies within its base's memory.
             x = np.ndarray(
                 shape, node["dtype"], buffer=base, offset=int(node["offset"]), strides=strides
@@ -477,6 +491,10 @@ class _Decoder:
             v, order = node["v"], node["order"]
             if not isinstance(v, np.ndarray) or v.dtype.name not in _DTYPES or order not in "CF":
                 raise CheckpointError(f"{where}: not a numeric numpy array")
+            if size != v.size:
+                raise CheckpointError(
+                    f"{where}: an array of shape {shape} stored with {v.size} elements"
+                )
             x = np.array(v.reshape(shape, order=order), order=order)
         if not node["writeable"]:
             x.flags.writeable = False

@@ -18,9 +18,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import rcnmp_opt
 from rcnmp_opt.baselines.cmaes import CMAES
 from rcnmp_opt.cli import main
+from rcnmp_opt.core.optimizer import Proposal
 from rcnmp_opt.envs.bottle2d import BottlePassing2DEnv
 from rcnmp_opt.running.ray_backend import RAY_MISSING, RayEvaluator, require_ray
 from rcnmp_opt.running.rundir import read_history
@@ -64,13 +64,17 @@ class Sabotaged(CMAES):
     bad_id = 5
     bad_value = 0.5  # constant: CrashEnv's process dies; NaN: step raises
 
-    def ask(self, n: int | None = None) -> list[rcnmp_opt.Candidate]:
+    def _propose(self, n: int) -> list[Proposal]:
+        # A proposal of the optimizer itself: tell refuses a candidate whose trajectory was
+        # replaced after ask.
+        props = super()._propose(n)
         out = []
-        for c in super().ask(n):
-            if c.id == self.bad_id:
-                bad = np.full_like(np.asarray(c.trajectory), self.bad_value)
-                c = dataclasses.replace(c, trajectory=bad)
-            out.append(c)
+        for i, p in enumerate(props):
+            if self._next_id + i == self.bad_id:
+                p = Proposal(
+                    np.full_like(np.asarray(p.trajectory), self.bad_value), p.origin, p.params
+                )
+            out.append(p)
         return out
 
 

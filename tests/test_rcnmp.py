@@ -260,7 +260,7 @@ def test_halves_the_error_on_a_smooth_target_within_300_evaluations() -> None:
     while not opt.stop():
         cands = opt.ask()
         opt.tell(cands, [-float(np.abs(c.trajectory - target).mean()) for c in cands])
-    assert opt.result.evaluations == 320  # 8 generations of 40: the budget is checked per ask
+    assert opt.result.evaluations == 300  # 7 generations of 40, the eighth cut to 20
     assert -opt.result.best_reward <= 0.5 * start_error
     assert opt.stop() == {"max_evaluations": 300}
 

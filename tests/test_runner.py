@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
@@ -23,6 +22,7 @@ from rcnmp_opt.algorithms import (
 )
 from rcnmp_opt.baselines.cmaes import CMAES
 from rcnmp_opt.core import checkpoint
+from rcnmp_opt.core.optimizer import Proposal
 from rcnmp_opt.envs.bottle2d import BottlePassing2DEnv
 from rcnmp_opt.rcnmp.diagnostics import conditional_fidelity
 from rcnmp_opt.running.rundir import RUN_FORMAT, read_history
@@ -77,14 +77,17 @@ class Sabotaged(CMAES):
     bad_id = 3
     bad_value = float("nan")
 
-    def ask(self, n: int | None = None) -> list[rcnmp_opt.Candidate]:
-        cands = super().ask(n)
+    def _propose(self, n: int) -> list[Proposal]:
+        # A proposal of the optimizer itself: tell refuses a candidate whose trajectory was
+        # replaced after ask.
+        props = super()._propose(n)
         out = []
-        for c in cands:
-            if c.id == self.bad_id:
-                bad = np.full_like(np.asarray(c.trajectory), self.bad_value)
-                c = dataclasses.replace(c, trajectory=bad)
-            out.append(c)
+        for i, p in enumerate(props):
+            if self._next_id + i == self.bad_id:
+                p = Proposal(
+                    np.full_like(np.asarray(p.trajectory), self.bad_value), p.origin, p.params
+                )
+            out.append(p)
         return out
 
 

@@ -10,9 +10,18 @@ The document lists each array's dtype (plain numbers and bools only), shape, off
 Nothing is unpickled, so a file cannot run code. Loading checks, before allocating anything,
 that the file is not larger than ``max_bytes``, that its header is this format's (read first,
 without the rest), that the checksum matches (truncation, bit flips and edits made without
-rewriting it), and that every array's declared size equals its stored bytes and lies inside
-the payload. Writes are atomic: a temporary file in the same folder is flushed, fsynced and
-renamed over the target. A checkpoint written by a package version with another
+rewriting it), that the document is at most ``max_document_bytes`` long and lists at most
+``max_arrays`` arrays, and that the arrays lie one after the other in the payload, each of
+exactly its declared size (so no array is larger than its stored bytes, and none overlaps
+another). A document nested too deeply, a reference to an array that does not exist, and an
+array referenced more than once (each would be a copy) are refused while decoding. What a load
+allocates is therefore bounded by the file: about twice its array bytes (the payload read,
+then each array copied out of it once) plus a small multiple of the document (the parsed
+values, about 10x its length at worst).
+
+Writes are atomic: a temporary file in the same folder is flushed, fsynced and renamed over
+the target. A new file gets the mode ``0o666`` less the umask, as any file the user writes; a
+replaced file keeps its mode. A checkpoint written by a package version with another
 ``major.minor`` (before 1.0: another minor) is refused, since the layout of an optimizer's state
 may change between them.
 """
@@ -23,8 +32,8 @@ import hashlib
 import json
 import math
 import os
+import stat
 import struct
-import tempfile
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -33,7 +42,9 @@ import numpy as np
 
 __all__ = [
     "FORMAT",
+    "MAX_ARRAYS",
     "MAX_BYTES",
+    "MAX_DOCUMENT_BYTES",
     "CheckpointError",
     "atomic_write_bytes",
     "check_compatible",
@@ -47,6 +58,12 @@ __all__ = [
 FORMAT = "rcnmp_opt.checkpoint/2"
 MAX_BYTES = 4 << 30
 """Largest checkpoint :func:`load` reads by default (4 GiB)."""
+MAX_DOCUMENT_BYTES = 64 << 20
+"""Longest JSON document :func:`load` parses by default (64 MiB; a run of thousands of
+generations holds a few MiB)."""
+MAX_ARRAYS = 1 << 20
+"""Most arrays a checkpoint may list by default (two per pending candidate, a few hundred
+otherwise)."""
 
 _MAGIC = b"RCNMPCKPT2 "
 _OLD_MAGIC = b"RCNMPCKPT1 "
@@ -101,40 +118,72 @@ def encode(state: Any) -> tuple[str, list[np.ndarray]]:
 
 
 def decode(document: str, arrays: list[np.ndarray]) -> Any:
-    """The inverse of :func:`encode` (torch is imported only if the state holds tensors)."""
+    """The inverse of :func:`encode` (torch is imported only if the state holds tensors).
+
+    Each array is referenced once (as :func:`encode` writes them): a reference to an array that
+    does not exist, or to one already used, raises ``ValueError``, as a document nested too
+    deeply does."""
+    used = bytearray(len(arrays))
+
+    def array(index: Any) -> np.ndarray:
+        if type(index) is not int or not 0 <= index < len(arrays):
+            raise ValueError(f"the state refers to no array {index!r} ({len(arrays)} stored)")
+        if used[index]:
+            raise ValueError(f"the state refers to array {index} more than once")
+        used[index] = 1
+        return arrays[index].copy()
 
     def walk(x: Any) -> Any:
         if isinstance(x, dict):
-            if set(x) == {"__tensor__"}:
+            if len(x) == 1 and "__tensor__" in x:
                 import torch
 
-                return torch.from_numpy(arrays[x["__tensor__"]].copy())
-            if set(x) == {"__ndarray__"}:
-                return arrays[x["__ndarray__"]].copy()
+                return torch.from_numpy(array(x["__tensor__"]))
+            if len(x) == 1 and "__ndarray__" in x:
+                return array(x["__ndarray__"])
             return {k: walk(v) for k, v in x.items()}
         if isinstance(x, list):
             return [walk(v) for v in x]
         return x
 
-    return walk(json.loads(document))
+    try:
+        return walk(json.loads(document))
+    except RecursionError:
+        raise ValueError("the state is nested too deeply") from None
 
 
 # ---------------------------------------------------------------------------------- files
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
-    """Write ``data`` to ``path`` so that a crash leaves the old file or the new one, whole."""
+    """Write ``data`` to ``path`` so that a crash leaves the old file or the new one, whole.
+
+    The temporary file (``.<name>.<random>.tmp`` in the same folder) is created with mode
+    ``0o666`` less the umask, or the mode of the file it replaces."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        mode: int | None = stat.S_IMODE(os.stat(path).st_mode)
+    except OSError:
+        mode = None
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
+    while True:
+        tmp = path.parent / f".{path.name}.{os.urandom(6).hex()}.tmp"
+        try:
+            fd = os.open(tmp, flags, 0o666)  # the kernel applies the umask
+            break
+        except FileExistsError:  # pragma: no cover - 48 random bits
+            continue
     try:
         with os.fdopen(fd, "wb") as f:
+            if mode is not None:
+                os.fchmod(f.fileno(), mode)
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
     dir_fd = os.open(path.parent, os.O_RDONLY)
     try:
@@ -156,16 +205,38 @@ def save(state: Any, path: str | os.PathLike[str]) -> None:
     atomic_write_bytes(path, _MAGIC + digest + b"\n" + payload)
 
 
-def load(path: str | os.PathLike[str], *, max_bytes: int = MAX_BYTES) -> Any:
-    """Read a state written by :func:`save`; any problem raises :class:`CheckpointError`."""
+def load(
+    path: str | os.PathLike[str],
+    *,
+    max_bytes: int = MAX_BYTES,
+    max_document_bytes: int = MAX_DOCUMENT_BYTES,
+    max_arrays: int = MAX_ARRAYS,
+) -> Any:
+    """Read a state written by :func:`save`; any problem raises :class:`CheckpointError`.
+
+    Args:
+        path: the file.
+        max_bytes: largest file accepted (bytes).
+        max_document_bytes: longest JSON document accepted (bytes).
+        max_arrays: most arrays accepted.
+    """
     path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"checkpoint {path} does not exist")
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} is not a regular file")
+    try:  # non-blocking: a FIFO put in its place must not hang the open
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise CheckpointError(f"checkpoint {path} does not exist{_link_note(path)}") from None
+    except OSError as exc:
+        raise CheckpointError(f"checkpoint {path} cannot be read: {exc}") from None
     try:
-        with open(path, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            os.close(fd)
+            raise CheckpointError(
+                f"checkpoint {path} is not a regular file: it is {_kind(st.st_mode)}"
+                f"{_link_note(path)}"
+            )
+        with open(fd, "rb") as f:
+            size = st.st_size
             header = f.read(_HEADER)
             if header.startswith(_OLD_MAGIC):
                 raise CheckpointError(
@@ -181,7 +252,7 @@ def load(path: str | os.PathLike[str], *, max_bytes: int = MAX_BYTES) -> Any:
                     f"checkpoint {path} is {size} bytes, more than the {max_bytes} bytes "
                     "load accepts (pass max_bytes to read a larger one)"
                 )
-            payload = f.read(max_bytes)
+            payload = f.read(max(0, size - len(header)))  # not max_bytes: read() allocates it
     except OSError as exc:
         raise CheckpointError(f"checkpoint {path} cannot be read: {exc}") from None
     if header[len(_MAGIC) : -1] != hashlib.sha256(payload).hexdigest().encode():
@@ -190,33 +261,79 @@ def load(path: str | os.PathLike[str], *, max_bytes: int = MAX_BYTES) -> Any:
             "match its contents"
         )
     try:
-        return _parse(payload)
+        return _parse(payload, max_document_bytes, max_arrays)
     except Exception as exc:
         raise CheckpointError(
             f"checkpoint {path} is malformed: {type(exc).__name__}: {exc}"
         ) from None
 
 
-def _parse(payload: bytes) -> Any:
+def _kind(mode: int) -> str:
+    """What a file of ``mode`` is, in words."""
+    kinds = [
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISFIFO, "a named pipe"),
+        (stat.S_ISSOCK, "a socket"),
+    ]
+    return next((name for test, name in kinds if test(mode)), "not a regular file")
+
+
+def _link_note(path: Path) -> str:
+    """``" (a symbolic link to <target>)"`` when ``path`` is one, else ``""``."""
+    try:
+        return f" (a symbolic link to {os.readlink(path)})" if path.is_symlink() else ""
+    except OSError:
+        return ""
+
+
+def _parse(payload: bytes, max_document_bytes: int, max_arrays: int) -> Any:
     """The state in a payload whose checksum matched; every size is checked before use."""
     if len(payload) < 8:
         raise ValueError("payload too short")
     (n_doc,) = struct.unpack("<Q", payload[:8])
     if n_doc > len(payload) - 8:
         raise ValueError("document length exceeds the payload")
-    raw = json.loads(payload[8 : 8 + n_doc])
+    if n_doc > max_document_bytes:
+        raise ValueError(
+            f"its document is {n_doc} bytes, more than the {max_document_bytes} bytes load "
+            "accepts (pass max_document_bytes to read a larger one)"
+        )
+    try:
+        raw = json.loads(payload[8 : 8 + n_doc])
+    except RecursionError:
+        raise ValueError("its document is nested too deeply") from None
     if not isinstance(raw, dict) or raw.get("format") != FORMAT:
         raise TypeError(f"not an {FORMAT} payload")
+    table, document = raw.get("arrays"), raw.get("state")
+    if not isinstance(table, list) or not isinstance(document, str):
+        raise TypeError("the document lacks its state or its table of arrays")
+    if len(table) > max_arrays:
+        raise ValueError(
+            f"it lists {len(table)} arrays, more than the {max_arrays} load accepts (pass "
+            "max_arrays to read it)"
+        )
     data = memoryview(payload)[8 + n_doc :]
-    arrays = []
-    for entry in raw["arrays"]:
+    arrays, offset = [], 0
+    for k, entry in enumerate(table):
+        if not isinstance(entry, dict) or not isinstance(entry.get("shape"), list):
+            raise TypeError(f"array {k} has no shape")
         dtype = np.dtype(str(entry["dtype"]))
         if dtype.char not in _DTYPES or dtype.hasobject or dtype.fields is not None:
             raise TypeError(f"array dtype {dtype} is not a plain number type")
+        if len(entry["shape"]) > 32:
+            raise ValueError(f"array {k} has {len(entry['shape'])} dimensions (at most 32)")
         shape = tuple(int(s) for s in entry["shape"])
-        offset = int(entry["offset"])
-        if any(s < 0 for s in shape) or offset < 0:
-            raise ValueError("negative array shape or offset")
+        if any(s < 0 for s in shape):
+            raise ValueError("negative array shape")
+        # Arrays lie one after the other, as save writes them: none overlaps another, and
+        # together they are exactly the stored bytes.
+        if int(entry["offset"]) != offset:
+            raise ValueError(
+                f"array {k} starts at offset {entry['offset']}, expected {offset} (arrays are "
+                "stored one after the other)"
+            )
         nbytes = math.prod(shape) * dtype.itemsize
         if offset + nbytes > len(data):  # declared size beyond the stored bytes: refuse
             raise ValueError(
@@ -224,7 +341,10 @@ def _parse(payload: bytes) -> Any:
                 f"({len(data) - offset} bytes left at its offset)"
             )
         arrays.append(np.frombuffer(data[offset : offset + nbytes], dtype=dtype).reshape(shape))
-    return decode(raw["state"], arrays)
+        offset += nbytes
+    if offset != len(data):
+        raise ValueError(f"{len(data) - offset} stored bytes belong to no array")
+    return decode(document, arrays)
 
 
 def check_compatible(

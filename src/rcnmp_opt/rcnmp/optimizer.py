@@ -28,7 +28,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from rcnmp_opt.core.optimizer import BaseOptimizer, Evaluation, Proposal
+from rcnmp_opt.core.optimizer import (
+    BaseOptimizer,
+    Evaluation,
+    Proposal,
+    check_torch_optimizer_state,
+)
 from rcnmp_opt.core.threads import torch_threads
 from rcnmp_opt.core.torch_safety import avoid_llvm_clash
 from rcnmp_opt.rcnmp.config import RCNMPConfig
@@ -338,14 +343,25 @@ class RCNMPOptimizer(BaseOptimizer):
         }
 
     def _load_algo_state(self, state: dict[str, Any]) -> None:
-        self.model.load_state_dict(state["model"])
+        # Called on a fresh optimizer made from the state's config (BaseOptimizer.load_state_dict):
+        # anything that disagrees with that config raises before the state is used.
+        try:
+            self.model.load_state_dict(state["model"])
+        except RuntimeError as exc:
+            raise ValueError(f"the model's weights do not fit its config: {exc}") from None
         self.model.to(self.device)
-        self._adam.load_state_dict(
-            {
-                "state": {int(k): v for k, v in state["adam_state"].items()},
-                "param_groups": state["adam_groups"],
-            }
-        )
+        adam = {
+            "state": {int(k): v for k, v in state["adam_state"].items()},
+            "param_groups": state["adam_groups"],
+        }
+        check_torch_optimizer_state(self._adam, adam)
+        self._adam.load_state_dict(adam)
+        held = len(state["buffer"]["rewards"])
+        if held > self.buffer.capacity:
+            raise ValueError(
+                f"the replay buffer holds {held} entries, more than its config's capacity "
+                f"{self.buffer.capacity}"
+            )
         self.buffer.load_state_dict(state["buffer"])
         if len(self.buffer):  # the fit of the buffer the model was last trained on
             self.normalizer.fit(self.buffer.trajectories, self.buffer.best_index())
@@ -355,9 +371,30 @@ class RCNMPOptimizer(BaseOptimizer):
 
 
 def _device(name: str) -> torch.device:
+    """The torch device ``name`` names, or ``ValueError`` when this torch cannot use it."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    try:
+        device = torch.device(name)
+    except RuntimeError as exc:
+        raise ValueError(f"device {name!r} is not a torch device: {exc}") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            has = (
+                f"CUDA {torch.version.cuda} but sees no GPU"
+                if torch.version.cuda
+                else "no CUDA support (a CPU-only build)"
+            )
+            raise ValueError(
+                f"device {name!r} is not available: this torch ({torch.__version__}) has {has}; "
+                "use device='cpu' (or 'auto': CUDA when available)"
+            )
+        count = torch.cuda.device_count()
+        if device.index is not None and device.index >= count:
+            raise ValueError(
+                f"device {name!r} is not available: this torch sees {count} CUDA device(s)"
+            )
+    return device
 
 
 def _arrays(evaluations: list[Evaluation]) -> tuple[np.ndarray, np.ndarray]:

@@ -12,7 +12,10 @@ Two levels of parallelism use Ray, for work that outgrows one machine:
 
 Ray is imported only when used; without it, :func:`require_ray` raises ``ImportError`` saying
 ``pip install 'rcnmp-opt[ray]'``. Connect to a cluster with :func:`init_ray` (``address="auto"``
-or ``"ray://host:10001"``) before, or let :class:`RayEvaluator` start a local Ray.
+or ``"ray://host:10001"``) before, or let :class:`RayEvaluator` start a local Ray. A local Ray
+started by :func:`init_ray` dies with the process that started it, however that process ends
+(on Linux, a small watcher process kills what Ray's own fate sharing leaves, such as its
+agents after a SIGKILL); actors started for a run are killed when the run ends or fails.
 
 >>> from rcnmp_opt.running.ray_backend import RayEvaluator  # importing never needs ray
 """
@@ -20,13 +23,24 @@ or ``"ray://host:10001"``) before, or let :class:`RayEvaluator` start a local Ra
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
+import time
 from collections import deque
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-from rcnmp_opt.running.evaluation import EnvSpec, EvaluationError, Outcome, evaluate_one, make_env
+from rcnmp_opt.running.evaluation import (
+    EnvSpec,
+    EvaluationError,
+    Outcome,
+    check_rollout_timeout,
+    evaluate_one,
+    make_env,
+)
 
 __all__ = [
     "RAY_MISSING",
@@ -62,7 +76,87 @@ def init_ray(address: str | None = None, **init_kwargs: Any) -> bool:
     if ray.is_initialized():
         return False
     ray.init(address=address, **init_kwargs)
+    _reap_after_exit()
     return True
+
+
+# A process of its own session (group kills leave it) that watches its stdin, a pipe this
+# process holds: at EOF (this process has ended, however), it waits for Ray's own fate sharing,
+# then SIGKILLs what is left of the processes it saw descend from the given roots, checking
+# each one's start time so that a reused PID is never hit. Ray's dashboard and runtime-env
+# agents otherwise outlive a SIGKILLed driver for good (they hang reporting the raylet's death
+# to a GCS that died with it).
+_REAPER = """
+import os, select, signal, sys, time
+roots = {int(a) for a in sys.argv[1:]}
+def table():
+    out = {}
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            try:
+                with open(f"/proc/{name}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            out[int(name)] = (int(fields[1]), fields[19], fields[0])
+    return out
+seen = {}
+while True:
+    procs = table()
+    family, grew = set(roots), True
+    while grew:
+        more = {p for p, (ppid, _, _) in procs.items() if ppid in family} - family
+        family |= more
+        grew = bool(more)
+    seen.update({p: procs[p][1] for p in family if p in procs})
+    ready, _, _ = select.select([0], [], [], 1.0)
+    if ready and not os.read(0, 1):
+        break
+time.sleep(2.0)
+procs = table()
+for pid, start in seen.items():
+    if pid in procs and procs[pid][1] == start and procs[pid][2] != "Z":
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
+"""
+
+_reapers: list[Any] = []  # their stdin pipes stay open as long as this process lives
+
+
+def _reap_after_exit() -> None:
+    """Linux: when this process has just started a local Ray (its children now include Ray's
+    processes), start the reaper above so that they never outlive it."""
+    if not sys.platform.startswith("linux"):
+        return
+    me = os.getpid()
+    roots = []
+    for name in os.listdir("/proc"):
+        if not name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{name}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{name}/cmdline", "rb") as f:
+                cmd = f.read()
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == me and b"ray" in cmd:
+            roots.append(name)
+    if not roots:  # joined a running cluster: its processes are not ours
+        return
+    try:
+        reaper = subprocess.Popen(
+            [sys.executable, "-c", _REAPER, *roots],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+    except OSError:  # best effort
+        return
+    _reapers.append(reaper)
 
 
 # ---------------------------------------------------------------------------------- actors
@@ -106,7 +200,10 @@ class RayEvaluator:
     outcome, as everywhere. An actor that dies (a simulator that kills its process) is replaced;
     the candidates it held are evaluated again one at a time, so the one that kills its actor is
     identified and told failed (``"the Ray actor died while evaluating candidate <id>"``), and
-    the others count.
+    the others count. With ``rollout_timeout``, candidates go one per call, and one still
+    running after that many seconds is told failed, its actor killed and replaced (the calls
+    queued behind it go to the other actors). :meth:`close` kills the actors; ``optimize(...,
+    backend="ray")`` closes the evaluator it made when the run ends, however it ends.
 
     Args:
         num_actors: actors to start (> 0); None: one per CPU free on the cluster when the first
@@ -119,6 +216,7 @@ class RayEvaluator:
             ``2 x in_flight`` chunks per actor (fewer calls, still balanced).
         start_timeout_s: seconds to wait for the actors to start and build their environment
             before raising :class:`EvaluationError` (e.g. when the cluster has no free CPU).
+        rollout_timeout: seconds a rollout may take (None: no limit), see above.
 
     Example (not run here: it starts Ray)::
 
@@ -141,6 +239,7 @@ class RayEvaluator:
         in_flight: int = 2,
         chunk_size: int | None = None,
         start_timeout_s: float = 300.0,
+        rollout_timeout: float | None = None,
     ) -> None:
         if num_actors is not None and (
             not isinstance(num_actors, (int, np.integer))
@@ -161,6 +260,7 @@ class RayEvaluator:
         self.in_flight = in_flight
         self.chunk_size = chunk_size
         self.start_timeout_s = float(start_timeout_s)
+        self.rollout_timeout = check_rollout_timeout(rollout_timeout)
         self._actors: list[Any] = []
         self._spec: EnvSpec | None = None
         self._started_ray = False
@@ -248,10 +348,16 @@ class RayEvaluator:
             )
         ray = self._ray
         self._ensure(spec)
-        size = self.chunk_size or max(1, n // (2 * self.in_flight * len(self._actors)))
+        timeout = self.rollout_timeout
+        if timeout is not None:
+            size = 1  # a deadline per rollout
+        else:
+            size = self.chunk_size or max(1, n // (2 * self.in_flight * len(self._actors)))
         todo = deque(range(k, min(k + size, n)) for k in range(0, n, size))
         results: list[Outcome | None] = [None] * n
         running: dict[Any, tuple[int, range]] = {}  # ObjectRef -> (actor slot, its candidates)
+        queues: dict[int, deque[Any]] = {s: deque() for s in range(len(self._actors))}
+        since: dict[int, float] = {}  # slot -> when its first queued call started (as seen here)
         lost: list[int] = []
 
         def call(slot: int, idx: Sequence[int]) -> Any:
@@ -260,31 +366,77 @@ class RayEvaluator:
 
         def submit(slot: int) -> None:
             chunk = todo.popleft()
-            running[call(slot, chunk)] = (slot, chunk)
+            ref = call(slot, chunk)
+            if not queues[slot]:
+                since[slot] = time.monotonic()
+            running[ref] = (slot, chunk)
+            queues[slot].append(ref)
+
+        def refill(slot: int) -> None:
+            while todo and len(queues[slot]) < self.in_flight:
+                submit(slot)
+
+        def drop(slot: int) -> list[range]:
+            """Forget the calls queued on ``slot``; their chunks."""
+            chunks = [running.pop(r)[1] for r in queues[slot]]
+            queues[slot].clear()
+            return chunks
 
         for _ in range(self.in_flight):
             for slot in range(len(self._actors)):
                 if todo:
                     submit(slot)
         while running:
-            (ref,), _ = ray.wait(list(running), num_returns=1)
+            wait = None
+            if timeout is not None:
+                first = min(since[s] for s, q in queues.items() if q)
+                wait = max(0.0, first + timeout - time.monotonic())
+            done, _ = ray.wait(list(running), num_returns=1, timeout=wait)
+            now = time.monotonic()
+            if not done:  # a rollout past the timeout: fail it, replace its actor
+                assert timeout is not None
+                for slot in [s for s, q in queues.items() if q and now >= since[s] + timeout]:
+                    hung, *rest = drop(slot)
+                    for i in hung:
+                        results[i] = Outcome(
+                            math.nan,
+                            False,
+                            {},
+                            f"the rollout of candidate {candidate_ids[i]} ran past the rollout "
+                            f"timeout of {timeout:g} s; its Ray actor was killed and replaced",
+                        )
+                    todo.extendleft(reversed(rest))
+                    self._replace(slot, spec)
+                    refill(slot)
+                continue
+            (ref,) = done
             slot, chunk = running.pop(ref)
+            queues[slot].remove(ref)
+            since[slot] = now
             try:
                 for i, outcome in zip(chunk, ray.get(ref), strict=True):
                     results[i] = outcome
             except ray.exceptions.RayActorError:
                 # The actor died: every chunk queued on it is lost; evaluated again below.
-                queued = [r for r, (s, _) in running.items() if s == slot]
-                lost += [*chunk, *(i for r in queued for i in running.pop(r)[1])]
+                lost += [*chunk, *(i for c in drop(slot) for i in c)]
                 self._replace(slot, spec)
             except ray.exceptions.RayError as exc:
                 ids = ", ".join(str(candidate_ids[i]) for i in chunk)
                 raise EvaluationError(f"evaluating candidates {ids} failed on Ray: {exc}") from exc
-            while todo and sum(s == slot for s, _ in running.values()) < self.in_flight:
-                submit(slot)
+            refill(slot)
         for i in sorted(lost):  # one at a time: the candidate that kills its actor is found
+            ref = call(0, [i])
             try:
-                (results[i],) = ray.get(call(0, [i]))
+                (results[i],) = ray.get(ref, timeout=timeout)
+            except ray.exceptions.GetTimeoutError:
+                self._replace(0, spec)
+                results[i] = Outcome(
+                    math.nan,
+                    False,
+                    {},
+                    f"the rollout of candidate {candidate_ids[i]} ran past the rollout timeout "
+                    f"of {timeout:g} s; its Ray actor was killed and replaced",
+                )
             except ray.exceptions.RayActorError:
                 self._replace(0, spec)
                 results[i] = Outcome(

@@ -10,17 +10,26 @@ A run folder (written by :func:`rcnmp_opt.running.runner.optimize`)::
     checkpoint.pt     optimizer + runner state after the last generation (atomic, written last)
     job.json          only in sweeps: the job that made the run and the code it ran
                       (:mod:`rcnmp_opt.running.sweep`)
+    .lock             the writer's lock (:func:`lock_run`), held for the run's life
 
 Every write but the history's is atomic (a temporary file renamed over the target), so a
-killed run leaves each file old or new, whole.
+killed run leaves each file old or new, whole. New files get the mode ``0o666`` less the umask.
+
+One writer at a time: :func:`~rcnmp_opt.running.runner.optimize` holds an exclusive
+``flock`` on ``.lock`` while it runs; another writer (a fresh run or a resume) is refused at
+once with :class:`RunLockedError`, naming the PID that holds it. The kernel releases the lock
+when its process ends, however it ends, so a lock left by a killed run never blocks. The file
+itself stays (removing it would let two writers lock two different files).
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
 import os
+import stat
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,17 +46,24 @@ __all__ = [
     "CONFIG_FILE",
     "HISTORY_FILE",
     "JOB_FILE",
+    "LOCK_FILE",
     "POPULATION_FILE",
     "RUN_FILES",
     "RUN_FORMAT",
+    "ResumeError",
     "RunData",
+    "RunFolderError",
+    "RunLock",
+    "RunLockedError",
     "append_history",
+    "describe_files",
     "find_runs",
     "holds_run",
     "is_run_dir",
     "jsonable",
     "load_checkpoint",
     "load_run",
+    "lock_run",
     "read_files",
     "read_history",
     "remove_temporaries",
@@ -66,8 +82,111 @@ BEST_FILE = "best.npy"
 POPULATION_FILE = "population.npz"
 CHECKPOINT_FILE = "checkpoint.pt"
 JOB_FILE = "job.json"
+LOCK_FILE = ".lock"
 RUN_FILES = (CONFIG_FILE, HISTORY_FILE, BEST_FILE, POPULATION_FILE, CHECKPOINT_FILE)
 """The files of a run, in the order a copy writes them (the checkpoint last)."""
+
+
+# ---------------------------------------------------------------------------------- errors
+
+
+class RunFolderError(ValueError):
+    """A run folder that cannot be used as asked; the message says what is there and what to
+    do (a ``ValueError``: the command line prints it as one error line, exit 2)."""
+
+
+class RunLockedError(RunFolderError):
+    """Another process is writing the run folder (it holds :data:`LOCK_FILE`).
+
+    Attributes:
+        folder: the run folder.
+        pid: the PID of the holder, or None when it could not be read.
+    """
+
+    def __init__(self, message: str, folder: Path, pid: int | None) -> None:
+        super().__init__(message)
+        self.folder, self.pid = folder, pid
+
+
+class ResumeError(RunFolderError):
+    """A resume refused: run files without a usable checkpoint, files of another run, or a
+    budget below what the run has already spent."""
+
+
+# ---------------------------------------------------------------------------------- the lock
+
+
+class RunLock:
+    """An exclusive ``flock`` on a run folder's :data:`LOCK_FILE` (see the module docstring);
+    :meth:`release` (or the end of the process) lets it go. A context manager."""
+
+    def __init__(self, folder: Path, fd: int) -> None:
+        self.folder, self._fd = folder, fd
+
+    @property
+    def held(self) -> bool:
+        return self._fd >= 0
+
+    def release(self) -> None:
+        """Let the lock go (idempotent)."""
+        if self._fd >= 0:
+            fd, self._fd = self._fd, -1
+            os.close(fd)  # closing the only descriptor of the open file releases its flock
+
+    def __enter__(self) -> RunLock:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+def lock_run(folder: str | os.PathLike[str]) -> RunLock:
+    """Lock the run folder ``folder`` (which must exist) for this process's writes.
+
+    Raises:
+        RunLockedError: another process (or another lock of this one) holds it; names its PID.
+        OSError: the lock file cannot be created (a read-only folder, say).
+    """
+    import fcntl
+
+    folder = Path(folder)
+    path = folder / LOCK_FILE
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        pid = _lock_holder(path)
+        who = f"PID {pid}" if pid is not None else "another process (its PID is not written yet)"
+        raise RunLockedError(
+            f"{folder} is in use: {who} is writing this run (it holds {path}). Wait for it to "
+            "end or stop it, or choose another folder",
+            folder,
+            pid,
+        ) from None
+    except BaseException:
+        os.close(fd)
+        raise
+    with contextlib.suppress(OSError):  # the PID, for the message of a refused writer
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return RunLock(folder, fd)
+
+
+def _lock_holder(path: Path) -> int | None:
+    """The PID written in a lock file, read a few times (the holder writes it just after it
+    locks)."""
+    import time
+
+    for _ in range(20):
+        try:
+            text = path.read_text().strip()
+        except OSError:
+            return None
+        if text.isdigit():
+            return int(text)
+        time.sleep(0.005)
+    return None
 
 
 # ---------------------------------------------------------------------------------- values
@@ -219,6 +338,48 @@ def read_history(path: str | os.PathLike[str]) -> tuple[list[dict[str, Any]], st
         except json.JSONDecodeError as exc:
             raise ValueError(f"{path}: line {k + 1} is not valid JSON ({exc})") from None
     return rows, torn
+
+
+def describe_files(folder: Path) -> str:
+    """What a folder holds of a run, in words: ``"config.json (cmaes, seed 0), history.jsonl
+    (2 rows), best.npy, checkpoint.pt (a symbolic link to x, which does not exist)"``."""
+    parts = []
+    for name in RUN_FILES:
+        path = folder / name
+        if not (path.exists() or path.is_symlink()):
+            continue
+        note = ""
+        if path.is_symlink():
+            target = os.readlink(path)
+            note = (
+                f"a symbolic link to {target}"
+                if path.exists()
+                else f"a symbolic link to {target}, which does not exist"
+            )
+        elif not path.is_file():
+            note = _kind(path)
+        elif name == HISTORY_FILE:
+            with contextlib.suppress(OSError, ValueError):
+                rows, _ = read_history(path)
+                note = f"{len(rows)} row{'s' if len(rows) != 1 else ''}"
+        elif name == CONFIG_FILE:
+            with contextlib.suppress(OSError, ValueError, AttributeError):
+                config = json.loads(path.read_text())
+                note = f"{config.get('algorithm')}, seed {config.get('seed')}"
+        parts.append(f"{name} ({note})" if note else name)
+    return ", ".join(parts) if parts else "no run files"
+
+
+def _kind(path: Path) -> str:
+    try:
+        mode = path.stat().st_mode
+    except OSError as exc:
+        return f"unreadable: {exc.strerror}"
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    return "not a regular file"
 
 
 def holds_run(folder: Path) -> bool:

@@ -17,14 +17,37 @@ deterministic, so history never depends on the number of workers.
 The library never prints: progress goes to callbacks (see :class:`Callback`). An optimizer may
 install callbacks of its own (:meth:`~rcnmp_opt.core.optimizer.BaseOptimizer.run_callbacks`):
 RC-NMP logs its conditional fidelity in the history's ``fidelity`` column that way.
+
+Run folders are safe to share and to damage:
+
+- one writer at a time: a run holds its folder's lock (:func:`~rcnmp_opt.running.rundir.lock_run`)
+  for its whole life, so a second run or resume on the folder raises
+  :class:`~rcnmp_opt.running.rundir.RunLockedError` at once, naming the PID that holds it (and
+  never touches the live run's files); a lock left by a killed process never blocks;
+- ``resume=True`` continues from the checkpoint, and refuses
+  (:class:`~rcnmp_opt.running.rundir.ResumeError`, saying what the folder holds and what to do)
+  a folder whose run files have no usable checkpoint (missing, a dangling symbolic link, a
+  device or directory in its place, unreadable, corrupted), except the files a run writes before
+  its first checkpoint (config and at most one history row), which are made again; a budget
+  below what the run has spent is refused, a larger one extends the run (said in ``notes``);
+- a rollout fault fails that rollout, on every backend alike (see
+  :mod:`rcnmp_opt.running.evaluation`); ``rollout_timeout`` fails a rollout that runs too long
+  and replaces its worker.
+
+:func:`handle_sigterm` makes SIGTERM interrupt a run as Ctrl-C does (:class:`Terminated`, a
+``KeyboardInterrupt``): the folder stays consistent, as it does after any kill.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
 import math
 import os
+import signal
+import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +56,7 @@ from typing import Any, Literal, NamedTuple, Protocol
 import gymnasium as gym
 import numpy as np
 
-from rcnmp_opt.core.checkpoint import package_version
+from rcnmp_opt.core.checkpoint import CheckpointError, package_version
 from rcnmp_opt.core.optimizer import BaseOptimizer, Candidate
 from rcnmp_opt.running import rundir
 from rcnmp_opt.running.evaluation import (
@@ -44,8 +67,9 @@ from rcnmp_opt.running.evaluation import (
     PopulationBackend,
     WorkerCrashError,
     candidate_seed,
+    check_rollout_timeout,
 )
-from rcnmp_opt.running.rundir import read_history
+from rcnmp_opt.running.rundir import ResumeError, RunFolderError, RunLockedError, read_history
 
 __all__ = [
     "HISTORY_FIELDS",
@@ -54,10 +78,15 @@ __all__ = [
     "EvaluationError",
     "GenerationEvent",
     "PopulationBackend",
+    "ResumeError",
+    "RunFolderError",
+    "RunLockedError",
     "RunResult",
     "RunStart",
+    "Terminated",
     "WorkerCrashError",
     "candidate_seed",
+    "handle_sigterm",
     "optimize",
     "read_history",
 ]
@@ -187,6 +216,51 @@ class RunResult:
         """Whether any rollout of the run succeeded."""
         return self.first_success is not None
 
+    @property
+    def all_failed(self) -> bool:
+        """Whether the run evaluated rollouts and every one of them failed (no reward at all:
+        the command line exits non-zero)."""
+        return self.evaluations > 0 and self.best_trajectory is None
+
+
+class Terminated(KeyboardInterrupt):
+    """A run stopped by a signal (SIGTERM, under :func:`handle_sigterm`), handled as Ctrl-C
+    is: cleanup runs, the run folder stays consistent, ``--resume`` continues it.
+
+    Attributes:
+        signum: the signal's number.
+        exit_code: the conventional exit status, ``128 + signum`` (143 for SIGTERM).
+    """
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(f"terminated by {signal.Signals(signum).name}")
+        self.signum = int(signum)
+        self.exit_code = 128 + self.signum
+
+
+@contextlib.contextmanager
+def handle_sigterm() -> Iterator[None]:
+    """Within the block, SIGTERM raises :class:`Terminated` in the main thread (as SIGINT raises
+    ``KeyboardInterrupt``); the previous handler is restored after. Does nothing outside the
+    main thread (where Python cannot set signal handlers).
+
+    >>> from rcnmp_opt.running.runner import handle_sigterm
+    >>> with handle_sigterm():
+    ...     pass
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def raise_terminated(signum: int, frame: Any) -> None:
+        raise Terminated(signum)
+
+    previous = signal.signal(signal.SIGTERM, raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
 
 # ---------------------------------------------------------------------------------- helpers
 
@@ -236,15 +310,15 @@ def _draw_seed() -> int:
 def _check_same_run(old: dict[str, Any], new: dict[str, Any], where: Path) -> None:
     for key in ("algorithm", "env", "seed", "reset_seed"):
         if old.get(key) != new.get(key):
-            raise ValueError(
+            raise ResumeError(
                 f"cannot resume {where}: its {key} is {old.get(key)!r}, this run's is "
-                f"{new.get(key)!r}"
+                f"{new.get(key)!r} (resume it with its own, or choose another folder)"
             )
     a, b = _flat(old.get("settings", {})), _flat(new.get("settings", {}))
     differ = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
     if differ:
         k = differ[0]
-        raise ValueError(
+        raise ResumeError(
             f"cannot resume {where}: setting {k!r} is {a.get(k)!r} there, {b.get(k)!r} here"
             + (f" (also differ: {', '.join(differ[1:])})" if differ[1:] else "")
         )
@@ -289,6 +363,7 @@ def optimize(
     settings: Mapping[str, Any] | None = None,
     preset: str | None = None,
     reset_seed: ResetSeed = "run",
+    rollout_timeout: float | None = None,
 ) -> RunResult:
     """Run ``optimizer`` on ``env`` until ``budget`` rollouts are told or it stops itself.
 
@@ -303,7 +378,8 @@ def optimize(
             to ``config.json``).
         callbacks: see :class:`Callback`.
         out: the run folder (None: nothing written). A folder that already holds a run is
-            refused unless ``resume``.
+            refused unless ``resume``; one another process is writing is refused always. The run
+            holds the folder's lock until it returns.
         executor: evaluate candidates through this ``concurrent.futures.Executor`` (it builds an
             environment per worker thread or process from the env's id and kwargs).
         workers: with ``backend="process"`` and no executor, N > 1 evaluates through a process
@@ -316,21 +392,34 @@ def optimize(
             or a :class:`PopulationBackend` object such as a ``RayEvaluator`` you made (reused
             across runs; you close it). ``backend="ray"`` builds each actor's environment from
             the id, as ``workers`` does.
-        resume: continue the run in ``out`` from its checkpoint (a fresh run if it has none);
-            without ``settings``, the run's own; with them, they must match.
+        resume: continue the run in ``out`` from its checkpoint (a fresh run if the folder holds
+            no run files; the files a run writes before its first checkpoint are made again);
+            without ``seed`` and ``settings``, the run's own; with them, they must match. A
+            larger ``budget`` extends the run; one below the rollouts it has spent is refused.
         env_kwargs: keyword arguments of ``gym.make`` (with an id only).
         settings: config overrides when ``optimizer`` is a name.
         preset: a preset of the algorithm's config when ``optimizer`` is a name.
         reset_seed: ``"run"`` (every rollout resets with the run seed: one fixed task) or
             ``"candidate"`` (a seed per candidate from :func:`candidate_seed`).
+        rollout_timeout: seconds a rollout may take (None: no limit); a rollout past it is told
+            failed (its error says so) and its worker process killed and replaced. Rollouts then
+            run in worker processes, one when ``workers`` is 1 (a process cannot interrupt its
+            own hung call into a simulator), or on the Ray actors; not with ``executor``, nor
+            with a backend object (give the timeout to ``RayEvaluator(rollout_timeout=...)``).
 
     Returns:
-        a :class:`RunResult`; rollouts that raised or gave NaN/inf are told ``failed=True`` and
-        listed in ``failures``.
+        a :class:`RunResult`; rollouts that failed (raised, exited, gave a reward that is not
+        finite or beyond 1e100, killed their worker, ran past ``rollout_timeout``) are told
+        ``failed=True`` and listed in ``failures``; ``all_failed`` says whether every one did.
 
     Raises:
         FileExistsError: ``out`` holds a run and ``resume`` is False.
-        ValueError: bad arguments, or ``resume`` with another algorithm, env or seed.
+        RunLockedError: another process is writing ``out`` (a ``ValueError``; names its PID).
+        ResumeError: ``resume`` refused: run files without a usable checkpoint, another
+            algorithm, env, seed or settings, or a budget below what was spent (a
+            ``ValueError``; says what the folder holds and what to do).
+        CheckpointError: the checkpoint was edited into a state that cannot be used.
+        ValueError: bad arguments.
         EvaluationError: the evaluation itself broke (a caller's executor lost a worker:
             :class:`WorkerCrashError`; Ray actors that cannot start or build the environment).
         ImportError: ``backend="ray"`` without the ``ray`` extra.
@@ -343,6 +432,7 @@ def optimize(
     if not isinstance(budget, (int, np.integer)) or isinstance(budget, bool) or budget < 1:
         raise ValueError(f"budget must be a positive integer (rollouts), got {budget!r}")
     _check_int(workers, "workers", optional=True)
+    timeout = check_rollout_timeout(rollout_timeout)
     remote: PopulationBackend | None = None
     if isinstance(backend, str):
         if backend not in ("process", "ray"):
@@ -353,39 +443,48 @@ def optimize(
         remote = backend
         if workers is not None:
             raise ValueError("workers do not apply to a backend object (it has its own workers)")
+        if timeout is not None:
+            raise ValueError(
+                "rollout_timeout does not apply to a backend object: give it to the backend "
+                "(RayEvaluator(rollout_timeout=...))"
+            )
     else:
         raise TypeError(f"backend must be 'process', 'ray' or a PopulationBackend, got {backend!r}")
     if executor is not None and (backend != "process" or (workers or 1) > 1):
         raise ValueError("pass either an executor, workers > 1 or a backend other than 'process'")
+    if executor is not None and timeout is not None:
+        raise ValueError(
+            "rollout_timeout cannot stop a rollout in a caller's executor (its workers cannot "
+            "be killed): use workers or backend='ray' instead"
+        )
     if reset_seed not in ("run", "candidate"):
         raise ValueError(f"reset_seed must be 'run' or 'candidate', got {reset_seed!r}")
+    if (settings or preset) and not isinstance(optimizer, str):
+        raise ValueError("settings and preset apply when the optimizer is given by name")
+    cbs = _callbacks(callbacks)
     owns_remote = backend == "ray"
     if owns_remote:  # before any file is written: ImportError without the extra
         from rcnmp_opt.running.ray_backend import RayEvaluator
 
-        remote = RayEvaluator(num_actors=workers)  # starts nothing until the first generation
-    if (settings or preset) and not isinstance(optimizer, str):
-        raise ValueError("settings and preset apply when the optimizer is given by name")
-    cbs = _callbacks(callbacks)
+        # starts nothing until the first generation
+        remote = RayEvaluator(num_actors=workers, rollout_timeout=timeout)
     out_dir = None if out is None else Path(out)
-    ckpt_state = None
-    if out_dir is not None:
-        if resume and (out_dir / rundir.CHECKPOINT_FILE).is_file():
-            ckpt_state = rundir.load_checkpoint(out_dir)
-        elif not resume and rundir.holds_run(out_dir):
-            raise FileExistsError(
-                f"{out_dir} already holds a run; resume it (resume=True, or --resume) or "
-                "choose another folder"
-            )
-
     n_workers = 1 if remote is not None else int(workers or 1)
-    parallel = executor is not None or n_workers > 1 or remote is not None
+    parallel = executor is not None or n_workers > 1 or remote is not None or timeout is not None
     evaluator: Evaluator | None = None
     env_obj, owns_env = None, False
+    lock: rundir.RunLock | None = None
     try:
+        prior = _Prior()
+        if out_dir is not None:
+            if out_dir.is_dir():  # at once: before reading anything of the folder
+                lock = rundir.lock_run(out_dir)
+            prior = _prior_run(out_dir, resume, int(budget))
         if parallel and isinstance(env, str):  # workers start now, while this process works
             early = EnvSpec(_run_key(), env, dict(env_kwargs or {}))
-            evaluator = Evaluator(None, early, executor, n_workers, remote, owns_remote)
+            evaluator = Evaluator(
+                None, early, executor, n_workers, remote, owns_remote, rollout_timeout=timeout
+            )
             evaluator.start()
         env_obj, env_id, kwargs, owns_env = _resolve_env(env, env_kwargs)
         if evaluator is None:
@@ -393,15 +492,17 @@ def optimize(
             if parallel:
                 if env_id is None:
                     raise ValueError(
-                        "parallel evaluation builds one environment per worker from an id: pass "
-                        "an environment id (or one made with gym.make)"
+                        "parallel evaluation and rollout_timeout build one environment per worker "
+                        "from an id: pass an environment id (or one made with gym.make)"
                     )
                 # an object is rebuilt from its spec, entry point included
                 spec = EnvSpec(_run_key(), env_obj.spec, {})
-            evaluator = Evaluator(env_obj, spec, executor, n_workers, remote, owns_remote)
+            evaluator = Evaluator(
+                env_obj, spec, executor, n_workers, remote, owns_remote, rollout_timeout=timeout
+            )
             evaluator.start()
-        if seed is None and ckpt_state is not None:
-            seed = int(ckpt_state["runner"]["seed"])
+        if seed is None and prior.seed is not None:
+            seed = prior.seed
         if seed is None and isinstance(optimizer, BaseOptimizer) and optimizer.seed is not None:
             seed = int(optimizer.seed)
         if seed is None:
@@ -410,9 +511,9 @@ def optimize(
         if isinstance(optimizer, str):
             from rcnmp_opt.algorithms import make_optimizer
 
-            if ckpt_state is not None and not settings and not preset:  # the run's own
-                settings = ckpt_state["config"].get("overrides") or {}
-                preset = ckpt_state["config"].get("preset")
+            if prior.config is not None and not settings and not preset:  # the run's own
+                settings = prior.config.get("overrides") or {}
+                preset = prior.config.get("preset")
             opt = make_optimizer(optimizer, env_obj, seed=seed, settings=settings, preset=preset)
         elif isinstance(optimizer, BaseOptimizer):
             opt = optimizer
@@ -435,26 +536,176 @@ def optimize(
         }
         run = _Run(opt, config, int(budget), out_dir)
         notes: list[str] = []
-        if ckpt_state is not None:
+        if prior.config is not None:
             assert out_dir is not None
-            _check_same_run(ckpt_state["config"], config, out_dir)
-            notes = run.restore(ckpt_state)
+            _check_same_run(prior.config, config, out_dir)
+        if prior.state is not None:
+            assert out_dir is not None
+            notes = run.restore(prior.state)
+            old = prior.config["budget"] if prior.config is not None else None
+            if isinstance(old, int) and old != budget:
+                change = "extended" if budget > old else "reduced"
+                notes.append(f"budget {change} from {old} to {budget} rollouts")
+            rundir.write_config(out_dir, config)
         elif out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
+            if lock is None:
+                lock = rundir.lock_run(out_dir)
+                if rundir.holds_run(out_dir):  # made by another writer since we looked
+                    raise FileExistsError(
+                        f"{out_dir} already holds a run (another writer just made it); resume "
+                        "it or choose another folder"
+                    )
+            if prior.restart:
+                notes = [
+                    "no checkpoint: the run had stopped before its first checkpoint; started "
+                    f"it again from the beginning (the folder held {prior.files})"
+                ]
+                for name in rundir.remove_temporaries(out_dir):
+                    notes.append(f"removed {name}, a file write interrupted by the crash")
+            rundir.write_config(out_dir, config)  # the config first: see _restartable
             rundir.write_history(out_dir, [])
-        if out_dir is not None:
-            rundir.write_config(out_dir, config)
         cbs = [*opt.run_callbacks(), *cbs]
         _call(cbs, "on_start", run.start_info(notes))
         stop = run.loop(evaluator, cbs, reset_seed)
-        result = run.result(stop, notes, resumed=ckpt_state is not None)
+        result = run.result(stop, notes, resumed=prior.state is not None)
         _call(cbs, "on_end", result)
         return result
     finally:
-        if evaluator is not None:
-            evaluator.close()
-        if owns_env and env_obj is not None:
-            env_obj.close()
+        try:
+            if evaluator is not None:
+                evaluator.close()
+            elif remote is not None and owns_remote:
+                remote.close()
+            if owns_env and env_obj is not None:
+                env_obj.close()
+        finally:
+            if lock is not None:
+                lock.release()
+
+
+class _Prior(NamedTuple):
+    """What a run folder held for a resume: a checkpoint (its state, config and seed), or the
+    files of a run stopped before its first checkpoint (``restart``; its config, if written),
+    and the files in words."""
+
+    state: dict[str, Any] | None = None
+    config: dict[str, Any] | None = None
+    seed: int | None = None
+    files: str = ""
+    restart: bool = False
+
+
+def _prior_run(out: Path, resume: bool, budget: int) -> _Prior:
+    """Check what ``out`` holds against ``resume`` and ``budget`` (under the folder's lock)."""
+    if not rundir.holds_run(out):
+        return _Prior()
+    files = rundir.describe_files(out)
+    if not resume:
+        raise FileExistsError(
+            f"{out} already holds a run ({files}); resume it (resume=True, or --resume) or "
+            "choose another folder"
+        )
+    advice = (
+        "A run cannot continue without its checkpoint: move the folder away (or delete it) to "
+        "start a new run there, or choose another folder"
+    )
+    path = out / rundir.CHECKPOINT_FILE
+    if path.exists() or path.is_symlink():
+        try:
+            state = rundir.load_checkpoint(out)
+        except CheckpointError as exc:
+            raise ResumeError(f"cannot resume {out}: {exc}. It holds {files}. {advice}") from None
+        runner = _runner_state(state, path)
+        spent = runner["evaluations"]
+        if budget < spent:
+            raise ResumeError(
+                f"cannot resume {out} with budget {budget}: it has already spent {spent} "
+                f"rollouts (its budget was {state['config'].get('budget')}); give a budget of "
+                f"at least {spent}"
+            )
+        return _Prior(state, state["config"], runner["seed"], files)
+    restart = _restartable(out)
+    if restart is None:
+        raise ResumeError(
+            f"cannot resume {out}: it holds run files ({files}) but no "
+            f"{rundir.CHECKPOINT_FILE}. {advice}"
+        )
+    config = restart or None
+    return _Prior(None, config, None if config is None else config["seed"], files, restart=True)
+
+
+def _restartable(out: Path) -> dict[str, Any] | None:
+    """What a run that stopped before its first checkpoint left: its ``config.json`` (``{}``
+    when it was not written yet) and at most one history row (the first generation's); None
+    when the folder holds more, or files that are not such a run's."""
+    try:
+        path = out / rundir.HISTORY_FILE
+        rows = read_history(path)[0] if path.exists() or path.is_symlink() else []
+        path = out / rundir.CONFIG_FILE
+        if not (path.exists() or path.is_symlink()):
+            # Killed before it wrote its config: nothing of it to lose, if it wrote nothing else.
+            others = (rundir.BEST_FILE, rundir.POPULATION_FILE)
+            lone = not rows and not any((out / n).exists() for n in others)
+            return {} if lone else None
+        config = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(config, dict) or config.get("format") != rundir.RUN_FORMAT or len(rows) > 1:
+        return None
+    seed = config.get("seed")
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        return None
+    if not isinstance(config.get("settings"), dict):
+        return None
+    return config
+
+
+def _runner_state(state: dict[str, Any], path: Path) -> dict[str, Any]:
+    """The runner's part of a run checkpoint, checked; ``CheckpointError`` when unusable."""
+    try:
+        config, r = state["config"], state["runner"]
+        if not isinstance(config, dict) or not isinstance(r, dict):
+            raise TypeError("config and runner must be dicts")
+        if not isinstance(state.get("optimizer"), dict):
+            raise TypeError("no optimizer state")
+        if not isinstance(config.get("settings", {}), dict) or not isinstance(
+            config.get("overrides") or {}, dict
+        ):
+            raise TypeError("the config's settings and overrides must be dicts")
+        if not isinstance(config.get("preset"), (str, type(None))):
+            raise TypeError("the config's preset must be a name or null")
+        best = r["best_trajectory"]
+        out: dict[str, Any] = {
+            "seed": _int(r["seed"], "seed"),
+            "generation": _int(r["generation"], "generation"),
+            "evaluations": _int(r["evaluations"], "evaluations"),
+            "best_reward": float(r["best_reward"]),
+            "best_trajectory": None if best is None else np.asarray(best, np.float64),
+            "first_success": None
+            if r["first_success"] is None
+            else _int(r["first_success"], "first_success"),
+            "history": [dict(row) for row in r["history"]],
+            "failures": [CandidateFailure(int(g), int(c), str(e)) for g, c, e in r["failures"]],
+            "wall_time": float(r["wall_time"]),
+        }
+        if len(out["history"]) != out["generation"]:
+            raise ValueError(
+                f"{len(out['history'])} history rows for {out['generation']} generations"
+            )
+        if out["best_trajectory"] is not None and out["best_trajectory"].ndim != 2:
+            raise ValueError("best_trajectory is not (T, d)")
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:
+        raise CheckpointError(
+            f"checkpoint {path} holds an unusable run state: {type(exc).__name__}: {exc}"
+        ) from None
+    return out
+
+
+def _int(v: Any, name: str) -> int:
+    if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v < 2**63:
+        raise TypeError(f"{name} must be an integer in [0, 2**63), got {v!r:.40}")
+    return v
 
 
 def _run_key() -> str:
@@ -482,19 +733,20 @@ class _Run:
 
     # -- files ----------------------------------------------------------------------------------
     def restore(self, state: dict[str, Any]) -> list[str]:
-        """Load a checkpoint; make ``history.jsonl`` hold exactly its rows; say what was done."""
+        """Load a checkpoint (all of it or nothing); make ``history.jsonl`` hold exactly its
+        rows; say what was done. Called under the folder's lock, so the temporary files it
+        removes are a dead writer's."""
         assert self.out is not None
-        r = state["runner"]
+        r = _runner_state(state, self.out / rundir.CHECKPOINT_FILE)
         self.opt.load_state_dict(state["optimizer"])
-        self.generation = int(r["generation"])
-        self.evaluations = int(r["evaluations"])
-        self.best_reward = float(r["best_reward"])
-        best = r["best_trajectory"]
-        self.best_trajectory = None if best is None else np.asarray(best, np.float64)
-        self.first_success = None if r["first_success"] is None else int(r["first_success"])
-        self.history = [dict(row) for row in r["history"]]
-        self.failures = [CandidateFailure(int(g), int(c), str(e)) for g, c, e in r["failures"]]
-        self.wall_offset = float(r["wall_time"])
+        self.generation = r["generation"]
+        self.evaluations = r["evaluations"]
+        self.best_reward = r["best_reward"]
+        self.best_trajectory = r["best_trajectory"]
+        self.first_success = r["first_success"]
+        self.history = r["history"]
+        self.failures = r["failures"]
+        self.wall_offset = r["wall_time"]
         notes = [f"resumed from the checkpoint after generation {self.generation - 1}"]
         for name in rundir.remove_temporaries(self.out):
             notes.append(f"removed {name}, a file write interrupted by the crash")
@@ -551,6 +803,8 @@ class _Run:
             remaining = self.budget - self.evaluations
             n = remaining if population is None else min(int(population), remaining)
             candidates = self.opt.ask(n)
+            if not candidates:  # the optimizer's own max_evaluations, counting pending ones
+                return dict(self.opt.stop()) or {"max_evaluations": self.opt.config.max_evaluations}
             seeds = [
                 self.seed if reset_seed == "run" else candidate_seed(self.seed, c.id)
                 for c in candidates
