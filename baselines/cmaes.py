@@ -328,6 +328,8 @@ class _Encoder:
             return {"t": "ref", "id": self._ids[id(x)]}
         if t is tuple:
             return {"t": "tuple", "v": [self(v, f"{where}[{i}]") for i, v in enumerate(x)]}
+        if t is range:  # pycma keeps one for small populations (selective mirrors)
+            return {"t": "range", "v": [x.start, x.stop, x.step]}
         if t is np.ndarray:
             return self._array(x, where)
         if t is list:
@@ -428,6 +430,14 @@ class _Decoder:
             return self._objects[int(node["id"])]
         if kind == "tuple":
             return tuple(self._items(node["v"], fresh, where))
+        if kind == "range":
+            values = node["v"]
+            if not (isinstance(values, list) and len(values) == 3):
+                raise CheckpointError(f"{where}: malformed range {values!r:.60}")
+            start, stop, step = (int(v) for v in values)
+            if step == 0:
+                raise CheckpointError(f"{where}: a range with step 0")
+            return range(start, stop, step)
         if kind in ("array", "view"):
             return self._number(node, self._array(node, where))
         if kind == "list":

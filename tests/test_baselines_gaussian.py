@@ -496,3 +496,16 @@ def test_sample_reuse_pools_generations() -> None:
 @pytest.mark.parametrize("module", [_gaussian, reps, dreps, cmaes])
 def test_docstring_examples(module) -> None:
     assert doctest.testmod(module).failed == 0
+
+
+@pytest.mark.parametrize("population", [4, 5, 6])
+def test_cmaes_with_a_small_population_checkpoints_exactly(population: int) -> None:
+    # pycma keeps a range object for small populations (selective mirrors)
+    opt = CMAES(np.zeros((20, 2)), seed=0, n_basis=3, population_size=population)
+    for _ in range(3):
+        cands = opt.ask()
+        opt.tell(cands, [float(i) for i in range(len(cands))])
+    clone = CMAES(np.zeros((20, 2)), seed=0, n_basis=3, population_size=population)
+    clone.load_state_dict(opt.state_dict())
+    for a, b in zip(opt.ask(), clone.ask(), strict=True):
+        np.testing.assert_array_equal(a.trajectory, b.trajectory)

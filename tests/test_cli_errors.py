@@ -129,3 +129,56 @@ def test_a_full_disk_is_one_line_and_the_folder_resumes(
     full = [json.loads(line) for line in (tmp_path / "full/history.jsonl").read_text().splitlines()]
     assert [{**r, "wall_time": 0} for r in rows] == [{**r, "wall_time": 0} for r in full]
     assert np.array_equal(np.load(out / "best.npy"), np.load(tmp_path / "full/best.npy"))
+
+
+_HANG_MODULE = """
+import time
+import gymnasium as gym
+from rcnmp_opt.envs.bottle2d import BottlePassing2DEnv
+
+class Hang(BottlePassing2DEnv):
+    def _execute(self, trajectory):
+        time.sleep(600)
+
+    score = _execute
+
+gym.register("Hang-v0", entry_point=Hang)
+"""
+
+
+def _hang_folder(tmp_path: Path) -> Path:
+    (tmp_path / "hangmod.py").write_text(_HANG_MODULE)
+    return tmp_path
+
+
+@pytest.mark.slow
+def test_rollout_timeout_fails_hung_rollouts_and_sigterm_exits_143(tmp_path: Path) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    folder = _hang_folder(tmp_path)
+    run = [sys.executable, "-m", "rcnmp_opt.cli", "run", "--env", "hangmod:Hang-v0", "--algo"]
+    run += ["cmaes", "--set", "population_size=4", "--budget", "4", "-q"]
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    start = time.monotonic()
+    done = subprocess.run(
+        [*run, "--out", "t", "--rollout-timeout", "0.5"], cwd=folder, env=env,
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 1 and time.monotonic() - start < 60, done.stderr
+    assert "every rollout failed" in done.stderr and "timeout" in done.stderr
+    proc = subprocess.Popen(
+        [*run, "--out", "s"], cwd=folder, env=env, stderr=subprocess.PIPE, text=True
+    )
+    deadline = time.monotonic() + 60
+    while not (folder / "s" / "config.json").exists():
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.1)
+    time.sleep(1.0)  # in the hung rollout
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=15) == 143
+    err = proc.stderr.read().strip() if proc.stderr else ""
+    assert err.splitlines() == ["rcnmp-opt: terminated (continue a run folder with --resume)"]

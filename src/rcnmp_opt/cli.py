@@ -29,6 +29,7 @@ from typing import Any
 
 from rcnmp_opt.core.checkpoint import CheckpointError
 from rcnmp_opt.running.evaluation import EvaluationError
+from rcnmp_opt.running.runner import Terminated
 
 __all__ = [
     "ProgressBar",
@@ -308,12 +309,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
             env_kwargs=env_kwargs,
             settings=settings,
             reset_seed=args.reset_seed,
+            rollout_timeout=args.rollout_timeout,
             callbacks=[bar],
         )
     finally:
         _shutdown_ray(started)
     print_summary(result, args.quiet)
-    if result.evaluations and len(result.failures) >= result.evaluations:
+    if result.all_failed:
         first = result.failures[0]
         print(
             f"{PROG} run: error: every rollout failed (the first, candidate {first.candidate_id}: "
@@ -679,6 +681,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="run",
         help="reset every rollout with the run seed (default) or a seed per candidate",
     )
+    p.add_argument(
+        "--rollout-timeout",
+        type=float,
+        metavar="SECONDS",
+        help="fail a rollout that runs longer (its worker is replaced; with --workers 1 the "
+        "rollouts then run in one worker process)",
+    )
     p.add_argument("--plot", action="store_true", help="also write the figures into --out")
     common(p)
     p.set_defaults(func=_cmd_run)
@@ -761,7 +770,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if "" not in sys.path and os.getcwd() not in sys.path:
             # as `python -m` does: a `module:Env-v0` id imports a module of the current folder
             sys.path.insert(0, os.getcwd())
-        return int(args.func(args))
+        from rcnmp_opt.running.runner import handle_sigterm
+
+        with handle_sigterm():
+            return int(args.func(args))
+    except Terminated as exc:
+        print(f"{PROG}: terminated (continue a run folder with --resume)", file=sys.stderr)
+        return exc.exit_code
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted (continue a run folder with --resume)", file=sys.stderr)
         return 130

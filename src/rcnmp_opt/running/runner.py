@@ -148,6 +148,9 @@ class GenerationEvent:
         failures: the failed rollouts with their errors.
         budget: the run's rollout budget.
         optimizer: the optimizer (after ``tell``).
+
+    The fields a callback reaches for most are properties too: ``generation``,
+    ``evaluations``, ``best_reward``, ``best_trajectory``, ``first_success``, ``wall_time``.
     """
 
     row: dict[str, Any]
@@ -158,6 +161,37 @@ class GenerationEvent:
     failures: list[CandidateFailure]
     budget: int
     optimizer: BaseOptimizer
+
+    @property
+    def generation(self) -> int:
+        """The generation just evaluated (0-based)."""
+        return int(self.row["generation"])
+
+    @property
+    def evaluations(self) -> int:
+        """Rollouts told so far, this one included."""
+        return int(self.row["evaluations"])
+
+    @property
+    def best_reward(self) -> float:
+        """The best reward so far (``-inf`` while every rollout failed)."""
+        best = self.row["best_reward"]
+        return -math.inf if best is None else float(best)
+
+    @property
+    def best_trajectory(self) -> np.ndarray | None:
+        """The best reference trajectory so far, shape (T, d) (a copy), or None."""
+        return self.optimizer.result.best_trajectory
+
+    @property
+    def first_success(self) -> int | None:
+        """Rollouts told when the first success was told (None before)."""
+        return self.row["first_success"]
+
+    @property
+    def wall_time(self) -> float:
+        """Seconds since the run started."""
+        return float(self.row["wall_time"])
 
 
 class Callback(Protocol):
