@@ -60,6 +60,7 @@ __all__ = [
     "WorkerCrashError",
     "candidate_seed",
     "check_rollout_timeout",
+    "die_with_parent",
     "evaluate_one",
     "make_env",
     "process_context",
@@ -260,7 +261,7 @@ def check_rollout_timeout(value: Any) -> float | None:
 _PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent() -> None:
+def die_with_parent() -> None:
     """Linux: have the kernel SIGKILL this process when the one that forked it dies."""
     if not sys.platform.startswith("linux"):
         return
@@ -285,7 +286,7 @@ def _pool_worker(conn: Any, lifeline: Any, spec: EnvSpec) -> None:
     """A :class:`RolloutPool` worker: build the environment, then evaluate what the pipe brings
     (``(index, trajectory, seed)``; None to stop), sending back ``(index, Outcome)``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    _die_with_parent()
+    die_with_parent()
     _watch(lifeline)
     env, error = None, None
     try:

@@ -228,7 +228,8 @@ def run_job(
             if same and meta is not None and meta.get("finished"):
                 return _result(job, folder, reused=True)
             if existing == "refresh" and not same:
-                shutil.rmtree(folder)
+                with rundir.lock_run(folder):  # never delete a run another process is writing
+                    shutil.rmtree(folder)
             else:
                 resume = True
         _write_job(folder, job, finished=False)
@@ -261,11 +262,19 @@ def _describe(exc: BaseException) -> str:
     return text
 
 
-def _init_worker(threads: int | None) -> None:
+def _set_threads(threads: int | None) -> None:
     if threads is not None:
         import torch
 
         torch.set_num_threads(threads)
+
+
+def _init_worker(threads: int | None) -> None:
+    """A sweep pool's worker: dies with the sweep (a killed sweep leaves no job running)."""
+    from rcnmp_opt.running.evaluation import die_with_parent
+
+    die_with_parent()
+    _set_threads(threads)
 
 
 # ---------------------------------------------------------------------------------- sweeps
@@ -329,7 +338,7 @@ def run_sweep(
     elif backend != "process":
         raise ValueError(f"backend must be 'process' or 'ray', got {backend!r}")
     elif parallel == 1:
-        _init_worker(threads)
+        _set_threads(threads)
         for k, job in enumerate(jobs):
             cbs = callbacks(job) if callbacks is not None else ()
             finish(k, run_job(job, existing, check_code, callbacks=cbs))
