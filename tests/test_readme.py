@@ -50,10 +50,15 @@ def test_the_readme_shows_the_two_commands_ci_runs() -> None:
     assert "make demo" in (ROOT / ".ci/run").read_text()
 
 
-def test_the_readme_loop_runs() -> None:
-    (code,) = [body for lang, body in BLOCKS if lang == "python"]
-    assert "seed=0" in code.split("rollout(")[1]  # the loop seeds its rollouts
-    exec(compile(code.replace("max_evaluations=400", "max_evaluations=40"), "README", "exec"), {})
+def test_the_readme_python_snippets_run() -> None:
+    loop, *others = [body for lang, body in BLOCKS if lang == "python"]
+    assert "seed=0" in loop.split("rollout(")[1]  # the loop seeds its rollouts
+    namespace: dict = {}
+    exec(compile(loop.replace("max_evaluations=400", "max_evaluations=40"), "README", "exec"),
+         namespace)  # fmt: skip
+    for code in others:  # in the reader's session: what the loop imported is there
+        exec(compile(code, "README", "exec"), namespace)
+    assert others, "the callback snippet"
 
 
 @pytest.mark.slow
