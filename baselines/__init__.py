@@ -8,11 +8,13 @@ class       reference                                  search space
 ``ACNMP``   Akbulut et al. 2020                        CNMP output + spline noise
 ``CNMP``    Seker et al. 2019                          CNMP output + spline noise
 ``CMAES``   Hansen 2016, through pycma                 RBF weights (shared basis)
+``BO``      Jones et al. 1998 (GP-EI), through Optuna  RBF weights (shared basis)
 ``PPO``     Schulman et al. 2017, through SB3          RBF weights (shared basis)
 ==========  =========================================  ==============================
 
 Each class is imported on first use, so ``from rcnmp_opt.baselines import CMAES`` loads neither
-torch nor stable-baselines3.
+torch nor stable-baselines3, and ``from rcnmp_opt.baselines import BO`` loads Optuna but not
+torch (its GP sampler imports torch at the first ``ask`` that fits a GP).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from rcnmp_opt.baselines.acnmp import ACNMP, ACNMPConfig
+    from rcnmp_opt.baselines.bo import BO, BOConfig
     from rcnmp_opt.baselines.cmaes import CMAES, CMAESConfig
     from rcnmp_opt.baselines.cnmp import CNMP, CNMPConfig
     from rcnmp_opt.baselines.dreps import DREPS, DREPSConfig
@@ -30,12 +33,14 @@ if TYPE_CHECKING:
 
 __all__ = [
     "ACNMP",
+    "BO",
     "CMAES",
     "CNMP",
     "DREPS",
     "PPO",
     "REPS",
     "ACNMPConfig",
+    "BOConfig",
     "CMAESConfig",
     "CNMPConfig",
     "DREPSConfig",

@@ -18,6 +18,7 @@ __all__ = [
     "bottle_reward_terms",
     "discs_hit",
     "gap_crossings",
+    "gate_crossings",
     "min_distances",
     "path_length",
 ]
@@ -126,6 +127,36 @@ def gap_crossings(paths: ArrayLike, centres: ArrayLike, radius: float) -> np.nda
     along = np.einsum("...i,i->...", hit - a, g) / float(g @ g)
     inside = change & (along >= 0.0) & (along <= 1.0)
     return np.count_nonzero(inside, axis=-1)
+
+
+def gate_crossings(paths: ArrayLike, gate: ArrayLike, radius: float) -> np.ndarray:
+    """How many times each path passes through a gate: a row of discs and the gaps between them.
+
+    ``gate`` lists ``k >= 2`` disc centres in order along the row; the gaps are those between
+    consecutive discs (as in :func:`gap_crossings`), and the count is their sum. A path that goes
+    round the row's ends crosses no gap; one that passes a gap and comes back through another
+    counts two. An odd count: the path ended on the other side of the gate.
+
+    Args:
+        paths: shape (..., T, 2), metres.
+        gate: disc centres, shape (k, 2), metres; consecutive ones farther apart than
+            ``2 * radius``.
+        radius: collision radius (m), > 0.
+
+    Returns:
+        int array, shape (...).
+
+    >>> gate = [(0.0, 0.0), (0.2, 0.0), (0.4, 0.0)]
+    >>> int(gate_crossings([[0.1, -1.0], [0.1, 1.0], [0.3, 1.0], [0.3, -1.0]], gate, 0.05))
+    2
+    """
+    c = _as_centres(gate)
+    if c.shape[0] < 2:
+        raise ValueError(f"a gate needs at least two discs, got shape {c.shape}")
+    return sum(
+        (gap_crossings(paths, c[i : i + 2], radius) for i in range(c.shape[0] - 1)),
+        start=np.zeros(np.shape(paths)[:-2], dtype=np.intp),
+    )
 
 
 def path_length(paths: ArrayLike) -> np.ndarray:

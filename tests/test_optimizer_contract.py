@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from rcnmp_opt import CheckpointError, RCNMPOptimizer
-from rcnmp_opt.baselines import ACNMP, CMAES, CNMP, DREPS, PPO, REPS
+from rcnmp_opt.baselines import ACNMP, BO, CMAES, CNMP, DREPS, PPO, REPS
 
 T, D = 30, 2
 _TINY_CNMP = dict(
@@ -35,6 +35,7 @@ OPTIMIZERS = {
     "reps": (REPS, dict(n_basis=4)),
     "dreps": (DREPS, dict(n_basis=4)),
     "cmaes": (CMAES, dict(n_basis=4)),
+    "bo": (BO, dict(n_basis=4, n_startup_trials=8, n_preliminary_samples=128)),
     "cnmp": (CNMP, _TINY_CNMP),
     "acnmp": (ACNMP, {**_TINY_CNMP, "adapt_steps": 3}),
     "ppo": (PPO, dict(n_basis=4, n_steps=8, batch_size=4, n_epochs=1, net_arch=(8,))),

@@ -37,6 +37,11 @@ def _trajectories(horizon: int, dim: int) -> st.SearchStrategy[np.ndarray]:
         ("rcnmp/ViaPoints-v0", {"n_points": 3, "dim": 1}),
         ("rcnmp/ViaPoints-v0", {"n_points": 5, "dim": 2}),
         ("rcnmp/BottlePassing2D-v0", {}),
+        ("rcnmp/ArmViaPoints-v0", {}),
+        ("rcnmp/ArmViaPoints-v0", {"n_links": 2, "n_points": 0, "horizon": 30}),
+        ("rcnmp/BottleSlalom2D-v0", {}),
+        ("rcnmp/OpenLoopPusher-v0", {}),
+        ("rcnmp/OpenLoopPointMaze-v0", {}),
     ],
 )
 @FAST

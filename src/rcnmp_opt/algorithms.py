@@ -41,6 +41,7 @@ ALGORITHMS: dict[str, str] = {
     "acnmp": "rcnmp_opt.baselines.acnmp:ACNMP",
     "cnmp": "rcnmp_opt.baselines.cnmp:CNMP",
     "cmaes": "rcnmp_opt.baselines.cmaes:CMAES",
+    "bo": "rcnmp_opt.baselines.bo:BO",
     "ppo": "rcnmp_opt.baselines.ppo:PPO",
 }
 """Algorithm name -> ``"module:Class"`` of its optimizer (imported lazily)."""
