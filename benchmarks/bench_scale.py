@@ -204,7 +204,12 @@ def bench_ur10(budget: int, repeats: int, use_ray: bool) -> None:
         start = time.perf_counter()
         res = optimize(UR10, "cmaes", budget=budget, seed=0, settings=CMAES_40, **kw)
         ends[name] = time.perf_counter() - start
-        histories.append([{k: v for k, v in r.items() if k != "wall_time"} for r in res.history])
+        histories.append(
+            [
+                {k: v for k, v in r.items() if k not in ("wall_time", "optimizer_time")}
+                for r in res.history
+            ]
+        )
         print(f"      {name:<22} {ends[name]:7.3f} s")
     assert all(h == histories[0] for h in histories), "histories differ between backends"
     if use_ray:
@@ -236,8 +241,10 @@ def bench_command(repeats: int, use_ray: bool) -> None:
                 subprocess.run([*base, *extra, "--out", str(out)], check=True)
                 times[name].append(time.perf_counter() - start)
                 rows = [json.loads(x) for x in (out / "history.jsonl").read_text().splitlines()]
-                histories.setdefault(name, [{**r, "wall_time": None} for r in rows])
-                assert histories[name] == [{**r, "wall_time": None} for r in rows]
+                histories.setdefault(
+                    name, [{**r, "wall_time": 0, "optimizer_time": 0} for r in rows]
+                )
+                assert histories[name] == [{**r, "wall_time": 0, "optimizer_time": 0} for r in rows]
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     same = all(h == histories["--workers 1"] for h in histories.values())

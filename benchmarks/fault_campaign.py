@@ -141,7 +141,7 @@ def _rows(folder: Path) -> list[dict[str, Any]] | None:
         rows, _ = read_history(folder / "history.jsonl")
     except (OSError, ValueError):
         return None
-    return [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]
+    return [{k: v for k, v in r.items() if k not in ("wall_time", "optimizer_time")} for r in rows]
 
 
 def _same_run(a: Path, b: Path) -> bool:

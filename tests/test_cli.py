@@ -37,7 +37,7 @@ TINY = [
 def _rows(folder: Path) -> list[dict]:
     rows, torn = read_history(folder / "history.jsonl")
     assert torn is None
-    return [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]
+    return [{k: v for k, v in r.items() if k not in ("wall_time", "optimizer_time")} for r in rows]
 
 
 def _is_png(path: Path) -> bool:
@@ -62,7 +62,7 @@ def test_run_writes_the_run_folder_and_a_summary(
     for name in ("config.json", "history.jsonl", "best.npy", "population.npz", "checkpoint.pt"):
         assert (out / name).is_file(), name
     rows = _rows(out)
-    assert len(rows) == 2 and set(rows[0]) == set(HISTORY_FIELDS) - {"wall_time"}
+    assert len(rows) == 2 and set(rows[0]) == set(HISTORY_FIELDS) - {"wall_time", "optimizer_time"}
     config = json.loads((out / "config.json").read_text())
     assert config["algorithm"] == "rcnmp" and config["settings"]["model"]["encoder_layers"] == [16]
     assert _is_png(out / "learning_curve.png") and _is_png(out / "population.png")

@@ -127,7 +127,8 @@ def test_a_full_disk_is_one_line_and_the_folder_resumes(
     assert main([*argv, "--out", str(tmp_path / "full"), "-q"]) == 0
     rows = [json.loads(line) for line in (out / "history.jsonl").read_text().splitlines()]
     full = [json.loads(line) for line in (tmp_path / "full/history.jsonl").read_text().splitlines()]
-    assert [{**r, "wall_time": 0} for r in rows] == [{**r, "wall_time": 0} for r in full]
+    timing = {"wall_time": 0, "optimizer_time": 0}
+    assert [{**r, **timing} for r in rows] == [{**r, **timing} for r in full]
     assert np.array_equal(np.load(out / "best.npy"), np.load(tmp_path / "full/best.npy"))
 
 

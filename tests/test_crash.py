@@ -80,7 +80,7 @@ def _argv(algo: str, out: Path) -> list[str]:
 def _rows(folder: Path) -> list[dict]:
     rows, torn = read_history(folder / "history.jsonl")
     assert torn is None
-    return [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]
+    return [{k: v for k, v in r.items() if k not in ("wall_time", "optimizer_time")} for r in rows]
 
 
 def _kill_when(proc: subprocess.Popen, ready, timeout: float = 90.0) -> bool:

@@ -37,11 +37,11 @@ requires_ray = pytest.mark.skipif(
 def _rows(folder: Path) -> list[dict[str, Any]]:
     rows, torn = read_history(folder / "history.jsonl")
     assert torn is None
-    return [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]
+    return [{k: v for k, v in r.items() if k not in ("wall_time", "optimizer_time")} for r in rows]
 
 
 def _strip(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    return [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]
+    return [{k: v for k, v in r.items() if k not in ("wall_time", "optimizer_time")} for r in rows]
 
 
 class CrashEnv(BottlePassing2DEnv):

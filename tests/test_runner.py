@@ -44,7 +44,7 @@ TINY_RCNMP = dict(
 
 
 def _strip(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    return [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]
+    return [{k: v for k, v in r.items() if k not in ("wall_time", "optimizer_time")} for r in rows]
 
 
 def _history(folder: Path) -> list[dict[str, Any]]:

@@ -16,7 +16,7 @@ ENV = "rcnmp/BottlePassing2D-v0"
 
 def _rows(folder: Path) -> list[dict]:
     rows, _ = rundir.read_history(folder / rundir.HISTORY_FILE)
-    return [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]
+    return [{k: v for k, v in r.items() if k not in ("wall_time", "optimizer_time")} for r in rows]
 
 
 def _jobs(root: Path, budget: int = 40) -> list[Job]:
@@ -38,7 +38,8 @@ def test_a_sweep_runs_every_job_as_optimize_would_in_parallel_or_not(tmp_path: P
         direct = optimize(ENV, a.job.algo, budget=40, seed=a.job.seed)
         assert _rows(Path(a.job.out)) == _rows(Path(b.job.out))
         assert _rows(Path(a.job.out)) == [
-            {k: v for k, v in r.items() if k != "wall_time"} for r in direct.history
+            {k: v for k, v in r.items() if k not in ("wall_time", "optimizer_time")}
+            for r in direct.history
         ]
         assert a.best_reward == b.best_reward == direct.best_reward
     meta = json.loads((Path(here[0].job.out) / rundir.JOB_FILE).read_text())
@@ -81,7 +82,8 @@ def test_refresh_reuses_same_jobs_resumes_unfinished_ones_and_reruns_stale_ones(
     assert res.ok and res.evaluations == 60 and not res.reused
     direct = optimize(ENV, "cmaes", budget=60, seed=1)
     assert _rows(Path(cm.out)) == [
-        {k: v for k, v in r.items() if k != "wall_time"} for r in direct.history
+        {k: v for k, v in r.items() if k not in ("wall_time", "optimizer_time")}
+        for r in direct.history
     ]
 
 

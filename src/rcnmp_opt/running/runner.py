@@ -98,6 +98,7 @@ HISTORY_FIELDS: dict[str, str] = {
     "mean_reward": "mean reward of this generation's rollouts that did not fail (or null)",
     "success_rate": "share of this generation's rollouts with info['success'] (failed: 0)",
     "wall_time": "seconds since the run started (resumed runs continue the count)",
+    "optimizer_time": "seconds of it spent in the optimizer's ask and tell (training included)",
     "generation_best": "best reward of this generation (or null)",
     "first_success": "rollouts told when the first success was told (null before)",
     "failed": "rollouts of this generation that raised or gave a non-finite reward",
@@ -763,6 +764,8 @@ class _Run:
         self.history: list[dict[str, Any]] = []
         self.failures: list[CandidateFailure] = []
         self.wall_offset = 0.0
+        self.optimizer_time = 0.0
+        """Seconds spent in ``ask`` and ``tell`` (resumed runs continue the count)."""
         self._t0 = time.perf_counter()
 
     # -- files ----------------------------------------------------------------------------------
@@ -781,6 +784,8 @@ class _Run:
         self.history = r["history"]
         self.failures = r["failures"]
         self.wall_offset = r["wall_time"]
+        last = self.history[-1] if self.history else {}
+        self.optimizer_time = float(last.get("optimizer_time") or 0.0)
         notes = [f"resumed from the checkpoint after generation {self.generation - 1}"]
         for name in rundir.remove_temporaries(self.out):
             notes.append(f"removed {name}, a file write interrupted by the crash")
@@ -836,7 +841,9 @@ class _Run:
                 return dict(fired)
             remaining = self.budget - self.evaluations
             n = remaining if population is None else min(int(population), remaining)
+            start = time.perf_counter()
             candidates = self.opt.ask(n)
+            self.optimizer_time += time.perf_counter() - start
             if not candidates:  # the optimizer's own max_evaluations, counting pending ones
                 return dict(self.opt.stop()) or {"max_evaluations": self.opt.config.max_evaluations}
             seeds = [
@@ -854,7 +861,9 @@ class _Run:
         failed = np.array([o.error is not None for o in outcomes], dtype=bool)
         rewards = np.array([o.reward for o in outcomes], dtype=np.float64)
         infos = [o.info if o.error is None else {"error": o.error} for o in outcomes]
+        start = time.perf_counter()
         self.opt.tell(candidates, rewards, infos, failed=failed)
+        self.optimizer_time += time.perf_counter() - start
         failures = [
             CandidateFailure(self.generation, c.id, str(o.error))
             for c, o in zip(candidates, outcomes, strict=True)
@@ -876,6 +885,7 @@ class _Run:
             "mean_reward": float(ok.mean()) if ok.size else None,
             "success_rate": float(np.mean([o.success for o in outcomes])),
             "wall_time": round(self._elapsed(), 4),
+            "optimizer_time": round(self.optimizer_time, 4),
             "generation_best": float(ok.max()) if ok.size else None,
             "first_success": self.first_success,
             "failed": int(failed.sum()),
