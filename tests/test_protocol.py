@@ -1,0 +1,55 @@
+"""The benchmark protocol keeps its splits apart: no test instance is ever tuned on."""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+import pytest
+import tomllib
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def protocol():  # type: ignore[no-untyped-def]
+    mp = pytest.MonkeyPatch()
+    mp.syspath_prepend(str(ROOT / "benchmarks"))  # the scripts import _common beside them
+    try:
+        yield importlib.import_module("protocol")
+    finally:
+        mp.undo()
+
+
+def test_tuning_runs_use_only_tuning_instances(protocol, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    for name, family in protocol.FAMILIES.items():
+        assert family.tune and family.test
+        assert not set(family.tune) & set(family.test), name
+        plan, jobs = protocol.tuning_plan(name, list(protocol.SPACES), 2, tmp_path)
+        assert {job.seed for _, job in jobs} <= set(family.tune), name
+        assert all(job.env_kwargs == family.kwargs(job.seed) for _, job in jobs)
+        for method, configs in plan.items():
+            assert configs[0] == ({}, {})  # the defaults are always tried
+            assert len(configs) == 3, method  # the same budget for every method
+
+
+def test_relative_scales_follow_the_action_range(protocol) -> None:  # type: ignore[no-untyped-def]
+    via = protocol.action_range("rcnmp/ViaPoints-v0", {"n_points": 2})
+    arm = protocol.action_range("rcnmp/ArmViaPoints-v0", {})
+    assert via == pytest.approx(3.0) and arm == pytest.approx(6.283185, rel=1e-5)
+    assert protocol.resolve({"sigma0": ("rel", 0.1), "n_basis": 5}, arm) == {
+        "sigma0": pytest.approx(0.628319),
+        "n_basis": 5,
+    }
+
+
+def test_committed_tuned_settings_came_from_the_tuning_split(protocol) -> None:  # type: ignore[no-untyped-def]
+    files = sorted((ROOT / "benchmarks/tuned").glob("*.toml"))
+    for path in files:
+        data = tomllib.loads(path.read_text())
+        family = protocol.FAMILIES[path.stem]
+        assert not set(data["tune"]) & set(data["test"]), path
+        assert set(data["tune"]) <= set(family.tune) and set(data["test"]) <= set(family.test)
+        for method, entry in data.items():
+            if isinstance(entry, dict):
+                assert entry["settings"] in [row["settings"] for row in entry["sweep"]], method
