@@ -19,8 +19,9 @@ torch (its GP sampler imports torch at the first ``ask`` that fits a GP).
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from rcnmp_opt.core.lazy import lazy_names
 
 if TYPE_CHECKING:
     from rcnmp_opt.baselines.acnmp import ACNMP, ACNMPConfig
@@ -51,13 +52,4 @@ __all__ = [
 _LAZY = {name: f"rcnmp_opt.baselines.{name.removesuffix('Config').lower()}" for name in __all__}
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_names(globals(), _LAZY)

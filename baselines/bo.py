@@ -61,7 +61,11 @@ from optuna.trial import TrialState
 from threadpoolctl import threadpool_limits
 
 from rcnmp_opt.core.basis import RBFBasis
-from rcnmp_opt.core.checkpoint import CheckpointError
+from rcnmp_opt.core.checkpoint import (
+    CheckpointError,
+    random_state_from_plain,
+    random_state_to_plain,
+)
 from rcnmp_opt.core.config import BaseConfig, check_int, check_number, config
 from rcnmp_opt.core.optimizer import BaseOptimizer, Evaluation, Proposal
 from rcnmp_opt.core.threads import torch_threads
@@ -292,8 +296,8 @@ class BO(BaseOptimizer):
             "params": params,
             "states": states,
             "values": values,
-            "sampler_random": _random_state_to_plain(self._sampler._rng.rng.get_state()),
-            "independent_random": _random_state_to_plain(
+            "sampler_random": random_state_to_plain(self._sampler._rng.rng.get_state()),
+            "independent_random": random_state_to_plain(
                 self._sampler._independent_sampler._rng.rng.get_state()  # type: ignore[attr-defined]
             ),
             "gp_cache": self._gp_cache_state(),
@@ -325,9 +329,13 @@ class BO(BaseOptimizer):
         if not np.all(np.isfinite(values[complete])):
             raise CheckpointError("BO state holds a complete trial without a finite reward")
         sampler = self._new_sampler(0)
-        sampler._rng.rng.set_state(_random_state_from_plain(state["sampler_random"]))
+        sampler._rng.rng.set_state(
+            random_state_from_plain(state["sampler_random"], "a BO sampler's numpy random state")
+        )
         sampler._independent_sampler._rng.rng.set_state(  # type: ignore[attr-defined]
-            _random_state_from_plain(state["independent_random"])
+            random_state_from_plain(
+                state["independent_random"], "a BO sampler's numpy random state"
+            )
         )
         cache = state["gp_cache"]
         if cache is not None:
@@ -357,32 +365,3 @@ class BO(BaseOptimizer):
                 )
         self._sampler, self._study, self._gp_cache = sampler, study, cache
         self._n_trials, self._n_complete = n, int(complete.sum())
-
-
-def _random_state_to_plain(state: Any) -> dict[str, Any]:
-    """numpy's legacy ``RandomState.get_state()`` tuple as a dict; the key as int64."""
-    name, key, pos, has_gauss, cached = state
-    return {
-        "bit_generator": str(name),
-        "key": np.asarray(key, np.int64),
-        "pos": int(pos),
-        "has_gauss": int(has_gauss),
-        "cached_gaussian": float(cached),
-    }
-
-
-def _random_state_from_plain(state: Any) -> tuple[Any, ...]:
-    if not isinstance(state, dict):
-        raise CheckpointError("BO state lacks a sampler's numpy random state")
-    key = np.asarray(state["key"])
-    if key.shape != (624,) or key.dtype.kind not in "iu" or key.min() < 0 or key.max() >= 2**32:
-        raise CheckpointError("BO state holds a malformed MT19937 key")
-    if state["bit_generator"] != "MT19937":
-        raise CheckpointError(f"BO state names the bit generator {state['bit_generator']!r}")
-    return (
-        "MT19937",
-        key.astype(np.uint32),
-        int(state["pos"]),
-        int(state["has_gauss"]),
-        float(state["cached_gaussian"]),
-    )

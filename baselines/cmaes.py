@@ -56,7 +56,11 @@ import cma
 import numpy as np
 
 from rcnmp_opt.core.basis import RBFBasis
-from rcnmp_opt.core.checkpoint import CheckpointError
+from rcnmp_opt.core.checkpoint import (
+    CheckpointError,
+    random_state_from_plain,
+    random_state_to_plain,
+)
 from rcnmp_opt.core.config import BaseConfig, config
 from rcnmp_opt.core.optimizer import BaseOptimizer, Evaluation, Proposal
 
@@ -222,7 +226,7 @@ class CMAES(BaseOptimizer):
             "cma_version": cma.__version__,
             "cma_seed": self._cma_seed,
             "es": _encode_strategy(self._es),
-            "numpy_random": _random_state_to_plain(self._random.state),
+            "numpy_random": random_state_to_plain(self._random.state),
             "buffer_x": np.array(self._buffer_x).reshape(-1, self.basis.n_params(self.dim)),
             "buffer_f": np.array(self._buffer_f, dtype=np.float64),
             "asked_since_tell": self._asked_since_tell,
@@ -247,7 +251,8 @@ class CMAES(BaseOptimizer):
             )
         random = _PycmaRandomState()
         with random:
-            np.random.set_state(_random_state_from_plain(state["numpy_random"]))  # noqa: NPY002
+            plain = random_state_from_plain(state["numpy_random"], "pycma's numpy random state")
+            np.random.set_state(plain)  # noqa: NPY002
         buffer_x = np.asarray(state["buffer_x"], np.float64).reshape(-1, n_params)
         buffer_f = [float(f) for f in state["buffer_f"]]
         if len(buffer_f) != len(buffer_x):
@@ -551,32 +556,3 @@ def _decode_strategy(node: Any, fresh: cma.CMAEvolutionStrategy) -> cma.CMAEvolu
     if type(es) is not cma.CMAEvolutionStrategy:
         raise CheckpointError(f"CMAES state holds a {type(es).__name__}, not a strategy")
     return es
-
-
-def _random_state_to_plain(state: Any) -> dict[str, Any] | None:
-    """numpy's legacy ``get_state()`` tuple as a dict; the key as int64 (torch lacks uint32)."""
-    if state is None:
-        return None
-    name, key, pos, has_gauss, cached = state
-    return {
-        "bit_generator": str(name),
-        "key": np.asarray(key, np.int64),
-        "pos": int(pos),
-        "has_gauss": int(has_gauss),
-        "cached_gaussian": float(cached),
-    }
-
-
-def _random_state_from_plain(state: Any) -> tuple[Any, ...]:
-    if not isinstance(state, dict):
-        raise CheckpointError("CMAES state lacks pycma's numpy random state")
-    key = np.asarray(state["key"])
-    if key.shape != (624,) or key.dtype.kind not in "iu" or key.min() < 0 or key.max() >= 2**32:
-        raise CheckpointError("CMAES state holds a malformed MT19937 key")
-    return (
-        str(state["bit_generator"]),
-        key.astype(np.uint32),
-        int(state["pos"]),
-        int(state["has_gauss"]),
-        float(state["cached_gaussian"]),
-    )

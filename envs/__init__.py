@@ -17,11 +17,11 @@ nothing twice.
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
 
 import gymnasium as gym
 
+from rcnmp_opt.core.lazy import lazy_names
 from rcnmp_opt.envs._base import EpisodicTrajectoryEnv
 from rcnmp_opt.envs.geometry import (
     bottle_reward,
@@ -87,13 +87,4 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_names(globals(), _LAZY)

@@ -171,17 +171,7 @@ class BottlePassing2DEnv(EpisodicTrajectoryEnv):
     def _execute(self, trajectory: np.ndarray) -> tuple[float, dict[str, Any]]:
         rewards, infos = self.score(trajectory[None])
         self._last_executed = infos["executed"][0]
-        info: dict[str, Any] = {
-            "executed": infos["executed"][0].copy(),
-            "n_bottles_down": int(infos["n_bottles_down"][0]),
-            "crossed": bool(infos["crossed"][0]),
-            "crossings": int(infos["crossings"][0]),
-            "length": float(infos["length"][0]),
-            "success": bool(infos["success"][0]),
-        }
-        for key in ("reward_bottles", "reward_cross", "reward_length"):
-            info[key] = float(infos[key][0])
-        return float(rewards[0]), info
+        return float(rewards[0]), first_of_batch(infos)
 
     # -- rendering ----------------------------------------------------------------------------
 
@@ -190,27 +180,51 @@ class BottlePassing2DEnv(EpisodicTrajectoryEnv):
         and the last executed path (none before the first step). None without a render mode."""
         if self.render_mode is None:
             return None
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-        from matplotlib.patches import Circle
+        return top_view(self.bottles, self.radius, self.start, self.goal, self.bounds,
+                        self._last_executed)  # fmt: skip
 
-        fig = Figure(figsize=(4, 4), dpi=100)
-        canvas = FigureCanvasAgg(fig)
-        ax = fig.add_subplot()
-        bottle_radius = min(0.03, 0.5 * self.radius)  # drawn size only (paper: 3 cm bottles)
-        for c in self.bottles:
-            ax.add_patch(Circle(tuple(c), self.radius, color="tab:gray", alpha=0.3, lw=0))
-            ax.add_patch(Circle(tuple(c), bottle_radius, color="black"))
-        if self._last_executed is not None:
-            ax.plot(*self._last_executed.T, color="tab:blue", lw=1.5)
-        ax.plot(*self.start, "o", color="tab:green", label="start")
-        ax.plot(*self.goal, "*", color="tab:red", ms=10, label="goal")
-        ax.set_xlim(float(self.bounds[0, 0]), float(self.bounds[1, 0]))
-        ax.set_ylim(float(self.bounds[0, 1]), float(self.bounds[1, 1]))
-        ax.set_aspect("equal")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.legend(loc="upper right", fontsize="small")
-        fig.tight_layout()
-        canvas.draw()
-        return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+def first_of_batch(infos: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The info of a batch's first rollout, from :meth:`score`'s arrays: numbers as Python
+    scalars, arrays as copies."""
+    out: dict[str, Any] = {}
+    for key, values in infos.items():
+        v = np.asarray(values)[0]
+        out[key] = v.item() if np.ndim(v) == 0 else np.array(v)
+    return out
+
+
+def top_view(
+    bottles: ArrayLike,
+    radius: float,
+    start: ArrayLike,
+    goal: ArrayLike,
+    bounds: np.ndarray,
+    path: np.ndarray | None,
+) -> np.ndarray:
+    """A planar scene as an (H, W, 3) uint8 image: collision discs of ``radius`` (light) around
+    the bottles (n, 2), start, goal and the executed ``path`` (T, 2) if any."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle
+
+    fig = Figure(figsize=(4, 4), dpi=100)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    bottle_radius = min(0.03, 0.5 * radius)  # drawn size only (paper: 3 cm bottles)
+    for c in np.asarray(bottles, dtype=np.float64).reshape(-1, 2):
+        ax.add_patch(Circle(tuple(c), radius, color="tab:gray", alpha=0.3, lw=0))
+        ax.add_patch(Circle(tuple(c), bottle_radius, color="black"))
+    if path is not None:
+        ax.plot(*np.asarray(path).T, color="tab:blue", lw=1.5)
+    ax.plot(*np.asarray(start), "o", color="tab:green", label="start")
+    ax.plot(*np.asarray(goal), "*", color="tab:red", ms=10, label="goal")
+    ax.set_xlim(float(bounds[0, 0]), float(bounds[1, 0]))
+    ax.set_ylim(float(bounds[0, 1]), float(bounds[1, 1]))
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="upper right", fontsize="small")
+    fig.tight_layout()
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()

@@ -13,7 +13,7 @@ from gymnasium import spaces
 from numpy.typing import ArrayLike
 
 from rcnmp_opt.envs._base import EpisodicTrajectoryEnv
-from rcnmp_opt.envs.bottle2d import _point
+from rcnmp_opt.envs.bottle2d import _point, first_of_batch, top_view
 from rcnmp_opt.envs.controller import PDController
 from rcnmp_opt.envs.geometry import (
     BOTTLE_PENALTY,
@@ -243,18 +243,7 @@ class BottleSlalom2DEnv(EpisodicTrajectoryEnv):
     def _execute(self, trajectory: np.ndarray) -> tuple[float, dict[str, Any]]:
         rewards, infos = self.score(trajectory[None])
         self._last_executed = infos["executed"][0]
-        info: dict[str, Any] = {
-            "executed": infos["executed"][0].copy(),
-            "n_bottles_down": int(infos["n_bottles_down"][0]),
-            "gate_crossings": infos["gate_crossings"][0].copy(),
-            "gates_passed": infos["gates_passed"][0].copy(),
-            "n_gates_missed": int(infos["n_gates_missed"][0]),
-            "length": float(infos["length"][0]),
-            "success": bool(infos["success"][0]),
-        }
-        for key in ("reward_bottles", "reward_gates", "reward_length"):
-            info[key] = float(infos[key][0])
-        return float(rewards[0]), info
+        return float(rewards[0]), first_of_batch(infos)
 
     # -- rendering ----------------------------------------------------------------------------
 
@@ -263,27 +252,5 @@ class BottleSlalom2DEnv(EpisodicTrajectoryEnv):
         and the last executed path (none before the first step). None without a render mode."""
         if self.render_mode is None:
             return None
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-        from matplotlib.patches import Circle
-
-        fig = Figure(figsize=(4, 4), dpi=100)
-        canvas = FigureCanvasAgg(fig)
-        ax = fig.add_subplot()
-        bottle_radius = min(0.03, 0.5 * self.radius)  # drawn size only
-        for c in np.vstack(self.gates):
-            ax.add_patch(Circle(tuple(c), self.radius, color="tab:gray", alpha=0.3, lw=0))
-            ax.add_patch(Circle(tuple(c), bottle_radius, color="black"))
-        if self._last_executed is not None:
-            ax.plot(*self._last_executed.T, color="tab:blue", lw=1.5)
-        ax.plot(*self.start, "o", color="tab:green", label="start")
-        ax.plot(*self.goal, "*", color="tab:red", ms=10, label="goal")
-        ax.set_xlim(float(self.bounds[0, 0]), float(self.bounds[1, 0]))
-        ax.set_ylim(float(self.bounds[0, 1]), float(self.bounds[1, 1]))
-        ax.set_aspect("equal")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.legend(loc="upper right", fontsize="small")
-        fig.tight_layout()
-        canvas.draw()
-        return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+        return top_view(np.vstack(self.gates), self.radius, self.start, self.goal, self.bounds,
+                        self._last_executed)  # fmt: skip

@@ -17,10 +17,10 @@ Layout (``docs/architecture.md``):
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import rcnmp_opt.envs as envs  # registers the environments (light: no torch)
+from rcnmp_opt.core.lazy import lazy_names
 
 if TYPE_CHECKING:
     from rcnmp_opt.core.checkpoint import CheckpointError
@@ -61,13 +61,4 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_names(globals(), _LAZY)

@@ -52,6 +52,8 @@ __all__ = [
     "encode",
     "load",
     "package_version",
+    "random_state_from_plain",
+    "random_state_to_plain",
     "save",
 ]
 
@@ -380,3 +382,37 @@ def check_compatible(
 def _series(version: str) -> tuple[str, ...]:
     """``"0.1.0.dev0"`` -> ``("0", "1")``: versions that share a checkpoint layout."""
     return tuple(version.split("+")[0].split(".")[:2])
+
+
+def random_state_to_plain(state: Any) -> dict[str, Any] | None:
+    """numpy's legacy ``RandomState.get_state()`` tuple as plain values (the key as int64), for
+    optimizers whose libraries draw from one (pycma, Optuna); None stays None."""
+    if state is None:
+        return None
+    name, key, pos, has_gauss, cached = state
+    return {
+        "bit_generator": str(name),
+        "key": np.asarray(key, np.int64),
+        "pos": int(pos),
+        "has_gauss": int(has_gauss),
+        "cached_gaussian": float(cached),
+    }
+
+
+def random_state_from_plain(state: Any, what: str) -> tuple[Any, ...]:
+    """The inverse of :func:`random_state_to_plain`, checked: :class:`CheckpointError` naming
+    ``what`` (whose random state it is) for anything but an MT19937 state."""
+    if not isinstance(state, dict):
+        raise CheckpointError(f"the state lacks {what}")
+    key = np.asarray(state.get("key"))
+    if key.shape != (624,) or key.dtype.kind not in "iu" or key.min() < 0 or key.max() >= 2**32:
+        raise CheckpointError(f"{what} holds a malformed MT19937 key")
+    if state.get("bit_generator") != "MT19937":
+        raise CheckpointError(f"{what} names the bit generator {state.get('bit_generator')!r}")
+    return (
+        "MT19937",
+        key.astype(np.uint32),
+        int(state["pos"]),
+        int(state["has_gauss"]),
+        float(state["cached_gaussian"]),
+    )
