@@ -414,11 +414,12 @@ def test_sigint_with_workers_stops_promptly_with_one_message(tmp_path: Path, tar
 def test_sigterm_can_be_handled_like_sigint() -> None:
     from rcnmp_opt.running.runner import Terminated, handle_sigterm
 
+    before = signal.getsignal(signal.SIGTERM)  # SIG_DFL, or what an earlier test (Ray) set
     with pytest.raises(Terminated) as info, handle_sigterm():
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(5)
     assert isinstance(info.value, KeyboardInterrupt) and info.value.exit_code == 143
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # restored
+    assert signal.getsignal(signal.SIGTERM) is before  # restored
 
 
 def test_a_run_in_which_every_rollout_failed_says_so() -> None:
