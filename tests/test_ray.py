@@ -9,7 +9,9 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import os
+import shutil
 import sys
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -22,7 +24,7 @@ from rcnmp_opt.baselines.cmaes import CMAES
 from rcnmp_opt.cli import main
 from rcnmp_opt.core.optimizer import Proposal
 from rcnmp_opt.envs.bottle2d import BottlePassing2DEnv
-from rcnmp_opt.running.ray_backend import RAY_MISSING, RayEvaluator, require_ray
+from rcnmp_opt.running.ray_backend import RAY_MISSING, RayEvaluator, init_ray, require_ray
 from rcnmp_opt.running.rundir import read_history
 from rcnmp_opt.running.runner import EvaluationError, optimize
 from rcnmp_opt.running.sweep import Job, _ray_task
@@ -58,6 +60,39 @@ if "rcnmp_test/RayCrash-v0" not in gym.registry:
 CRASH_ENV = f"{__name__}:rcnmp_test/RayCrash-v0"  # Ray workers import this module by name
 
 
+class CrashAtEnv(BottlePassing2DEnv):
+    """Kills its process when it gets to its ``at``-th rollout (batched or not): every time, or
+    with ``flag`` only the first time in any process (which creates that file)."""
+
+    def __init__(self, at: int = 25, flag: str | None = None, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self._at, self._flag, self._count = at, flag, 0
+
+    def _tick(self, n: int) -> None:
+        before, self._count = self._count, self._count + n
+        if not before < self._at <= self._count:
+            return
+        if self._flag is not None:
+            try:
+                os.close(os.open(self._flag, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+            except FileExistsError:
+                return
+        os._exit(3)
+
+    def score(self, references: Any) -> Any:
+        self._tick(len(references))
+        return super().score(references)
+
+    def _execute(self, trajectory: np.ndarray) -> tuple[float, dict[str, Any]]:
+        self._tick(1)
+        return super()._execute(trajectory)
+
+
+if "rcnmp_test/RayCrashAt-v0" not in gym.registry:
+    gym.register("rcnmp_test/RayCrashAt-v0", entry_point=f"{__name__}:CrashAtEnv")
+CRASH_AT_ENV = f"{__name__}:rcnmp_test/RayCrashAt-v0"
+
+
 class Sabotaged(CMAES):
     """CMA-ES whose candidate ``bad_id`` carries ``bad_value`` everywhere."""
 
@@ -84,15 +119,31 @@ def local_ray() -> Iterator[Any]:
     tests = str(Path(__file__).parent)  # so that Ray workers can import this module
     old = os.environ.get("PYTHONPATH")
     os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (tests, old) if p)
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    # Ray's session files and the tasks' scratch folders (those of the processes the tests
+    # kill included) in a folder of the tests, removed after: TMPDIR as Ray's processes see it.
+    temp = tempfile.mkdtemp(prefix="rcnmp-t-", dir="/tmp")  # short: Ray's socket paths
+    old_tmp, cached = os.environ.get("TMPDIR"), tempfile.tempdir
+    os.environ["TMPDIR"] = temp
+    try:
+        # A Ray of the tests' own, whatever runs on the machine (init() without an address
+        # would join a cluster started by `ray start`, or the one RAY_ADDRESS names).
+        assert init_ray(None, num_cpus=2, include_dashboard=False)
+    finally:
+        _restore("TMPDIR", old_tmp)
+        tempfile.tempdir = cached
     try:
         yield ray
     finally:
         ray.shutdown()
-        if old is None:
-            os.environ.pop("PYTHONPATH", None)
-        else:
-            os.environ["PYTHONPATH"] = old
+        _restore("PYTHONPATH", old)
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def _restore(name: str, value: str | None) -> None:
+    if value is None:
+        os.environ.pop(name, None)
+    else:
+        os.environ[name] = value
 
 
 # ------------------------------------------------------------------------------ without ray
@@ -134,6 +185,23 @@ def test_a_remote_task_ships_its_run_folder_back(tmp_path: Path) -> None:
     assert len(_rows(tmp_path / "shipped")) == 6
     assert _rows(tmp_path / "shipped")[:4] == _strip(here.history)
     assert _rows(tmp_path / "shipped")[4:] == _strip(full.history)[4:]
+
+
+def test_a_task_removes_the_scratch_folders_that_dead_tasks_left(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from rcnmp_opt.running import rundir, sweep
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    dead, alive, young = (tmp_path / f"rcnmp-ray-{n}" for n in ("dead", "alive", "young"))
+    for d in (dead, alive, young):
+        (d / "run").mkdir(parents=True)
+    for d in (dead, alive):
+        os.utime(d, (1e9, 1e9))  # long ago
+    with rundir.lock_run(alive), sweep._scratch() as mine:  # a live task holds its lock
+        assert mine.parent == tmp_path and mine.is_dir()
+        assert not dead.exists() and alive.exists() and young.exists()
+    assert not mine.exists()
 
 
 # ------------------------------------------------------------------------------ on Ray
@@ -210,3 +278,159 @@ def test_actors_that_cannot_start_are_an_error_not_a_hang(local_ray: Any) -> Non
             optimize("rcnmp_test/DriverOnly-v0", "cmaes", budget=20, seed=0, backend="ray")
     finally:
         del gym.registry["rcnmp_test/DriverOnly-v0"]
+
+
+# ------------------------------------------------------------------------------ lost nodes
+# A killed raylet cannot be had on a one-node Ray (tests/test_ray_cluster.py kills a real one):
+# here a process that kills itself plays the part, and node_lost says its node is gone.
+
+
+def _pretend_nodes_die(monkeypatch: pytest.MonkeyPatch) -> list[str | None]:
+    from rcnmp_opt.running import ray_backend
+
+    asked: list[str | None] = []
+
+    def lost(node: str | None) -> bool:
+        asked.append(node)
+        return True
+
+    monkeypatch.setattr(ray_backend, "node_lost", lost)
+    return asked
+
+
+@requires_ray
+@pytest.mark.parametrize("shared", [True, False], ids=["shared-folder", "shipped-files"])
+def test_a_run_lost_with_its_node_is_run_again_from_its_checkpoint(
+    tmp_path: Path, local_ray: Any, monkeypatch: pytest.MonkeyPatch, shared: bool
+) -> None:
+    from rcnmp_opt.running import sweep
+
+    asked = _pretend_nodes_die(monkeypatch)
+    if not shared:  # as on a node that cannot see the run folders: files shipped as they go
+        monkeypatch.setattr(
+            sweep,
+            "_write_probes",
+            lambda roots, token: {r: (str(tmp_path / "no"), token) for r in roots},
+        )
+    settings = {"population_size": 10}
+    once = {"at": 35, "flag": str(tmp_path / "crashed")}  # in generation 4 of 6, once
+    jobs = [
+        Job(CRASH_AT_ENV, "cmaes", 1, 60, str(tmp_path / "once"), once, settings),
+        Job(CRASH_AT_ENV, "cmaes", 2, 60, str(tmp_path / "always"), {"at": 5}, settings),
+        Job(ENV, "cmaes", 3, 60, str(tmp_path / "fine"), settings=settings),
+    ]
+    retries: list[tuple[str, int, str]] = []
+    results = sweep.run_sweep(
+        jobs,
+        backend="ray",
+        max_node_retries=2,
+        ship_every_s=0.0,
+        on_retry=lambda job, n, msg: retries.append((job.out, n, msg)),
+    )
+    once_r, always_r, fine_r = results
+    assert once_r.ok and once_r.node_retries == 1, once_r.error
+    assert fine_r.ok and fine_r.node_retries == 0
+    here = optimize(CRASH_AT_ENV, "cmaes", budget=60, seed=1, env_kwargs=once, settings=settings)
+    assert _rows(tmp_path / "once") == _strip(here.history)  # the flag exists: no crash here
+    assert not always_r.ok and always_r.node_retries == 2
+    assert always_r.error is not None and "lost with its Ray node 3 times" in always_r.error
+    assert "seed 2" in always_r.error and "max_node_retries=2" in always_r.error
+    assert [(Path(o).name, n) for o, n, _ in retries if o == jobs[0].out] == [("once", 1)]
+    (msg,) = [m for o, _, m in retries if o == jobs[0].out]
+    assert "continuing after 3 generation(s)" in msg  # its last checkpoint came back
+    assert asked and all(isinstance(n, str) for n in asked)  # the task said where it ran
+
+
+@requires_ray
+def test_a_task_killed_by_its_own_rollout_on_a_live_node_is_not_retried(
+    tmp_path: Path, local_ray: Any
+) -> None:
+    from rcnmp_opt.running.sweep import run_sweep
+
+    job = Job(
+        CRASH_AT_ENV, "cmaes", 1, 60, str(tmp_path / "r"), {"at": 35}, {"population_size": 10}
+    )
+    (result,) = run_sweep([job], backend="ray", max_node_retries=3)
+    assert result.error is not None and result.node_retries == 0
+    assert "the Ray worker of run cmaes on" in result.error and "WorkerCrashedError" in result.error
+    assert "workers > 1 to find the candidate" in result.error
+
+
+@requires_ray
+def test_an_actor_lost_with_its_node_is_replaced_and_its_candidates_evaluated_again(
+    tmp_path: Path, local_ray: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    _pretend_nodes_die(monkeypatch)
+    kwargs = {"at": 7, "flag": str(tmp_path / "crashed")}  # one actor's 7th rollout, once
+    with RayEvaluator(num_actors=2, chunk_size=2) as ev:
+        res = optimize(CRASH_AT_ENV, "cmaes", budget=40, seed=0, env_kwargs=kwargs, backend=ev)
+        assert ev.nodes_lost == 1 and ev.num_actors == 2
+    assert not res.failures  # evaluated again, not told failed
+    here = optimize(CRASH_AT_ENV, "cmaes", budget=40, seed=0, env_kwargs=kwargs)
+    assert _strip(res.history) == _strip(here.history)
+
+
+@requires_ray
+def test_a_local_ray_is_its_own_whatever_cluster_runs_and_quiet_unless_asked(
+    tmp_path: Path,
+) -> None:
+    """init_ray(None) (``--backend ray`` without ``--address``) starts a Ray of its own even when
+    a cluster started by ``ray start`` runs here and RAY_ADDRESS names it (where a bare
+    ``ray.init()`` joins it), runs a sweep there, and prints nothing of Ray's unless asked."""
+    import json
+    import subprocess
+
+    from test_ray_cluster import Cluster
+
+    cluster = Cluster()
+    try:
+        cluster.start_head()
+        script = tmp_path / "probe.py"
+        script.write_text(
+            f"""
+import json, os, sys
+import ray
+from rcnmp_opt.running.ray_backend import VERBOSE_ENV, init_ray
+from rcnmp_opt.running.sweep import Job, run_sweep
+
+def mark(text):
+    for stream in (sys.stdout, sys.stderr):
+        print(text, file=stream, flush=True)
+
+out = {{}}
+ray.init()  # the trap: RAY_ADDRESS names the running cluster
+out["bare"] = ray.get_runtime_context().gcs_address
+ray.shutdown()
+mark("=== quiet ===")
+assert init_ray(None, num_cpus=1, include_dashboard=False)
+out["own"] = ray.get_runtime_context().gcs_address
+job = Job({ENV!r}, "cmaes", 0, 20, {str(tmp_path / "run")!r})
+out["ok"] = [r.ok for r in run_sweep([job], backend="ray")]
+ray.shutdown()
+mark("=== verbose ===")
+os.environ[VERBOSE_ENV] = "1"
+assert init_ray(None, num_cpus=1, include_dashboard=False)
+ray.shutdown()
+mark("=== end ===")
+with open({str(tmp_path / "out.json")!r}, "w") as f:
+    json.dump(out, f)
+"""
+        )
+        # Its own Ray sessions in the cluster's folder (removed with it).
+        env = {**os.environ, "RAY_ADDRESS": cluster.address, "TMPDIR": str(cluster.temp)}
+        env.pop("RCNMP_RAY_VERBOSE", None)
+        proc = subprocess.run(
+            [sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=240
+        )
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    finally:
+        cluster.stop()
+    assert not cluster.left()
+    out = json.loads((tmp_path / "out.json").read_text())
+    assert out["bare"].endswith(f":{cluster.port}")  # what the issue ran into
+    assert out["own"] != out["bare"] and out["ok"] == [True]
+    for stream in (proc.stdout, proc.stderr):
+        quiet = stream.split("=== quiet ===\n", 1)[1].split("=== verbose ===\n", 1)[0]
+        assert quiet == "", quiet
+    verbose = proc.stderr.split("=== verbose ===\n", 1)[1].split("=== end ===", 1)[0]
+    assert "Started a local Ray instance" in verbose

@@ -19,6 +19,11 @@ What happens to a folder that already holds a run is the sweep's ``existing`` po
   otherwise.
 
 Each run folder gets a ``job.json``: the job, the code version, and whether the run finished.
+
+On Ray (``backend="ray"``), a run lost with its node (the node's raylet killed, the machine gone)
+is run again on another node, continuing from the last checkpoint that reached this machine, up
+to ``max_node_retries`` times; a run whose task process dies on a live node (a rollout that
+kills it) is a failed job, as before. ``docs/ray.md`` says what a lost node costs.
 """
 
 from __future__ import annotations
@@ -27,11 +32,13 @@ import contextlib
 import hashlib
 import importlib
 import json
+import os
 import secrets
 import shutil
 import tempfile
+import time
 import traceback
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import BrokenExecutor, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
@@ -53,6 +60,10 @@ __all__ = [
 
 Existing = Literal["refuse", "resume", "refresh"]
 _PROBE = ".rcnmp_ray_probe"  # written by the driver into a sweep folder: "can a task see it?"
+SHIP_ENV = "RCNMP_RAY_SHIP_FILES"
+"""An environment variable of a Ray node (set where ``ray start`` runs, ``1``): its tasks work in
+a scratch folder and send the run files back, as on a node that cannot see the sweep folder,
+even when it can (for a folder whose shared copy is slow or not to be trusted, and for tests)."""
 
 
 @dataclass(frozen=True)
@@ -115,6 +126,8 @@ class JobResult:
     seconds: float = 0.0
     """The run's own wall time (all its sessions)."""
     failed_rollouts: int = 0
+    node_retries: int = 0
+    """Times the run was started again because its Ray node was lost (``backend="ray"``)."""
 
     @property
     def ok(self) -> bool:
@@ -290,6 +303,9 @@ def run_sweep(
     threads: int | None = None,
     on_done: Callable[[JobResult, int, int], None] | None = None,
     callbacks: Callable[[Job], Sequence[Any]] | None = None,
+    max_node_retries: int = 3,
+    ship_every_s: float = 5.0,
+    on_retry: Callable[[Job, int, str], None] | None = None,
 ) -> list[JobResult]:
     """Run every job; one result per job, in job order.
 
@@ -304,6 +320,14 @@ def run_sweep(
         on_done: called with each result, the number done and the total, as runs finish.
         callbacks: the run callbacks of a job (a progress bar, say), for runs in this process
             (``parallel=1``) only.
+        max_node_retries: with Ray, times a run lost with its node is started again on another
+            node (>= 0); after that, the job's result holds an error naming the run and what
+            was tried, and the other runs go on.
+        ship_every_s: with Ray, seconds between two copies of a run's files that a task on a
+            node that cannot see the run folder sends back (after a generation; 0: after every
+            one): what a run lost with such a node continues from.
+        on_retry: with Ray, called with the job, the retry number (1, 2, ...) and a one-line
+            message when a run lost with its node is started again.
 
     Raises:
         FileExistsError: ``existing="refuse"`` and a folder holds a run (nothing has run).
@@ -317,6 +341,12 @@ def run_sweep(
         raise ValueError(f"existing must be 'refuse', 'resume' or 'refresh', got {existing!r}")
     if not isinstance(parallel, int) or parallel < 1:
         raise ValueError(f"parallel must be a positive integer, got {parallel!r}")
+    if not isinstance(max_node_retries, int) or max_node_retries < 0:
+        raise ValueError(
+            f"max_node_retries must be a non-negative integer, got {max_node_retries!r}"
+        )
+    if not ship_every_s >= 0:
+        raise ValueError(f"ship_every_s must be >= 0, got {ship_every_s!r}")
     if existing == "refuse":
         taken = [j.out for j in jobs if rundir.holds_run(Path(j.out))]
         if taken:
@@ -334,7 +364,9 @@ def run_sweep(
             on_done(result, done, len(jobs))
 
     if backend == "ray":
-        _sweep_on_ray(jobs, existing, check_code, finish)
+        _sweep_on_ray(
+            jobs, existing, check_code, finish, max_node_retries, float(ship_every_s), on_retry
+        )
     elif backend != "process":
         raise ValueError(f"backend must be 'process' or 'ray', got {backend!r}")
     elif parallel == 1:
@@ -396,27 +428,156 @@ def _sweep_in_pool(
 # ---------------------------------------------------------------------------------- Ray
 
 
+def _run_files(out: Path) -> dict[str, bytes]:
+    """The run files of ``out`` and its ``job.json``, to ship."""
+    files = rundir.read_files(out)
+    with contextlib.suppress(OSError):
+        files[rundir.JOB_FILE] = (out / rundir.JOB_FILE).read_bytes()
+    return files
+
+
+class _RunFiles:
+    """A Ray actor of the sweep, on the driver's node: where each job's latest task runs, and
+    the latest run files a task on a node without the run folder sent back."""
+
+    def __init__(self) -> None:
+        self._where: dict[int, tuple[int, str | None, bool]] = {}
+        self._files: dict[int, tuple[int, dict[str, bytes]]] = {}
+
+    def started(self, key: int, attempt: int, node: str | None, direct: bool) -> None:
+        self._where[key] = (attempt, node, direct)
+
+    def put(self, key: int, attempt: int, files: dict[str, bytes]) -> None:
+        if self._where.get(key, (attempt,))[0] == attempt:
+            self._files[key] = (attempt, files)
+
+    def take(
+        self, key: int
+    ) -> tuple[tuple[int, str | None, bool] | None, tuple[int, dict[str, bytes]] | None]:
+        return self._where.get(key), self._files.pop(key, None)
+
+
+class _Shipper:
+    """A run callback of a task on a node without the run folder: after a generation (its
+    checkpoint written), at most every ``every_s`` seconds, the run files go to the sweep's
+    :class:`_RunFiles` actor, delivered before the run goes on (what a lost run continues
+    from)."""
+
+    def __init__(self, sink: Any, key: int, attempt: int, out: Path, every_s: float) -> None:
+        self.sink, self.key, self.attempt, self.out, self.every_s = sink, key, attempt, out, every_s
+        self._last = time.monotonic()
+
+    def on_generation(self, event: Any) -> None:
+        if time.monotonic() - self._last < self.every_s:
+            return
+        import ray
+
+        with contextlib.suppress(Exception):  # the driver's node is gone: so is the sweep
+            ray.get(self.sink.put.remote(self.key, self.attempt, _run_files(self.out)), timeout=60)
+        self._last = time.monotonic()
+
+
+def _wait_for_folder(folder: Path, timeout_s: float = 60.0) -> None:
+    """Wait (a while) for the process of a lost node that may still hold ``folder``'s lock to
+    be gone; the run then takes the lock itself (or says who holds it)."""
+    deadline = time.monotonic() + timeout_s
+    while folder.is_dir() and time.monotonic() < deadline:
+        try:
+            with rundir.lock_run(folder):
+                return
+        except rundir.RunLockedError:
+            time.sleep(0.5)
+        except OSError:
+            return
+
+
 def _ray_task(
-    job: Job, existing: Existing, check_code: bool, probe: tuple[str, str], shipped: Any
+    job: Job,
+    existing: Existing,
+    check_code: bool,
+    probe: tuple[str, str],
+    shipped: Any,
+    sink: Any = None,
+    key: int = 0,
+    attempt: int = 0,
+    ship_every_s: float = 5.0,
 ) -> tuple[JobResult, dict[str, bytes] | None]:
     """A Ray task: the job into its folder when this node sees it (the probe file reads
-    back), else into a scratch folder whose files are returned to the driver."""
+    back), else into a scratch folder whose files are returned to the driver, and sent to the
+    ``sink`` (:class:`_RunFiles`) as the run goes (``ship_every_s``). The task first tells the
+    sink where it runs (``key``: the job, ``attempt``: 0, then the retry number)."""
+    from rcnmp_opt.running.ray_backend import this_node
+
     path, token = probe
     try:
         direct = Path(path).read_text() == token
     except OSError:
         direct = False
+    if os.environ.get(SHIP_ENV, "").strip() not in ("", "0"):
+        direct = False
+    if sink is not None:
+        import ray
+
+        with contextlib.suppress(Exception):
+            ray.get(sink.started.remote(key, attempt, this_node(), direct), timeout=60)
     if direct:
+        if attempt:
+            _wait_for_folder(Path(job.out))
         return run_job(job, existing, check_code), None
-    with tempfile.TemporaryDirectory(prefix="rcnmp-ray-") as scratch:
-        out = Path(scratch) / "run"
+    with _scratch() as scratch:
+        out = scratch / "run"
         if shipped:
             rundir.write_files(out, shipped)
-        result = run_job(job, existing, check_code, out=out)
-        files = rundir.read_files(out)
-        with contextlib.suppress(OSError):
-            files[rundir.JOB_FILE] = (out / rundir.JOB_FILE).read_bytes()
-        return result, files
+        cbs = [] if sink is None else [_Shipper(sink, key, attempt, out, ship_every_s)]
+        result = run_job(job, existing, check_code, out=out, callbacks=cbs)
+        return result, _run_files(out)
+
+
+_SCRATCH = "rcnmp-ray-"
+
+
+@contextlib.contextmanager
+def _scratch() -> Iterator[Path]:
+    """A task's scratch folder (in the node's temporary folder), locked while the task lives,
+    removed after; first the scratch folders of tasks that died there (a rollout that killed
+    its process, a raylet killed under it) are removed: unlocked, and older than a minute."""
+    base = Path(tempfile.gettempdir())
+    for old in base.glob(f"{_SCRATCH}*"):
+        try:
+            if time.time() - old.stat().st_mtime < 60:
+                continue
+            with rundir.lock_run(old):  # refused while its task lives
+                shutil.rmtree(old, ignore_errors=True)
+        except (rundir.RunLockedError, OSError):
+            continue
+    with tempfile.TemporaryDirectory(prefix=_SCRATCH, ignore_cleanup_errors=True) as folder:
+        with rundir.lock_run(folder):
+            yield Path(folder)
+
+
+def _write_probes(roots: Iterable[Path], token: str) -> dict[Path, tuple[str, str]]:
+    """A probe file in each sweep folder: a task that reads it back sees the run folders."""
+    probes = {}
+    for root in roots:
+        root.mkdir(parents=True, exist_ok=True)
+        probes[root] = (str(root / _PROBE), token)
+        Path(probes[root][0]).write_text(token)
+    return probes
+
+
+def _system_failure(ray: Any, exc: BaseException) -> bool:
+    """Whether Ray says the task's node (or its result, with that node) was lost, whatever the
+    run did."""
+    exceptions = ray.exceptions
+    kinds = tuple(
+        k
+        for k in (
+            getattr(exceptions, name, None)
+            for name in ("NodeDiedError", "LocalRayletDiedError", "ObjectLostError")
+        )
+        if isinstance(k, type)
+    )
+    return isinstance(exc, kinds)
 
 
 def _sweep_on_ray(
@@ -424,64 +585,167 @@ def _sweep_on_ray(
     existing: Existing,
     check_code: bool,
     finish: Callable[[int, JobResult], None],
+    max_node_retries: int = 3,
+    ship_every_s: float = 5.0,
+    on_retry: Callable[[Job, int, str], None] | None = None,
 ) -> None:
     """Every job a Ray task reserving ``workers`` CPUs; the run folders end up on this machine
-    as if run here (a task on another node works in a scratch folder and ships it back)."""
-    from rcnmp_opt.running.ray_backend import require_ray
+    as if run here (a task on another node works in a scratch folder and ships it back, as it
+    goes and at its end). A run lost with its node is submitted again, from what its folder
+    holds here, up to ``max_node_retries`` times."""
+    from rcnmp_opt.running import ray_backend
 
-    ray = require_ray()
+    ray = ray_backend.require_ray()
     if not ray.is_initialized():
         raise RuntimeError(
             "Ray is not connected: call rcnmp_opt.running.ray_backend.init_ray() first"
         )
     jobs = [replace(j, out=str(Path(j.out).resolve())) for j in jobs]  # the tasks' cwd differ
-    roots = {Path(j.out).parent for j in jobs}
-    token = secrets.token_hex(16)
-    probes = {}
-    for root in roots:
-        root.mkdir(parents=True, exist_ok=True)
-        probes[root] = (str(root / _PROBE), token)
-        Path(probes[root][0]).write_text(token)
-    task = ray.remote(max_retries=0)(_ray_task)  # a crashed run is reported, not rerun
+    probes = _write_probes({Path(j.out).parent for j in jobs}, secrets.token_hex(16))
+    task = ray.remote(max_retries=0)(_ray_task)  # retried here, for node losses only
+    sink = _make_sink(ray)
     pending: dict[Any, int] = {}
+    tries = [0] * len(jobs)  # node losses of each job
+    lost_on: list[list[str]] = [[] for _ in jobs]
+    # A retry resumes what the sweep itself started (or a folder the first try already judged).
+    again: Existing = "refresh" if existing == "refresh" else "resume"
+
+    def submit(k: int) -> None:
+        job = jobs[k]
+        out = Path(job.out)
+        shipped = _run_files(out) if rundir.holds_run(out) else None
+        cpus = max(1, job.workers or 1)
+        ref = task.options(num_cpus=cpus).remote(
+            job,
+            existing if tries[k] == 0 else again,
+            check_code,
+            probes[out.parent],
+            shipped,
+            sink,
+            k,
+            tries[k],
+            ship_every_s,
+        )
+        pending[ref] = k
+
     try:
-        for k, job in enumerate(jobs):
-            out = Path(job.out)
-            shipped = None
-            if rundir.holds_run(out):
-                shipped = rundir.read_files(out)
-                with contextlib.suppress(OSError):
-                    shipped[rundir.JOB_FILE] = (out / rundir.JOB_FILE).read_bytes()
-            cpus = max(1, job.workers or 1)
-            ref = task.options(num_cpus=cpus).remote(
-                job, existing, check_code, probes[out.parent], shipped
-            )
-            pending[ref] = k
+        for k in range(len(jobs)):
+            submit(k)
         while pending:
             (ref,), _ = ray.wait(list(pending), num_returns=1)
             k = pending.pop(ref)
             try:
                 result, files = ray.get(ref)
             except ray.exceptions.RayError as exc:
-                finish(
-                    k,
-                    JobResult(
+                where, latest = _take(ray, sink, k)
+                node = where[1] if where is not None and where[0] == tries[k] else None
+                if not _system_failure(ray, exc) and not (
+                    isinstance(exc, ray.exceptions.WorkerCrashedError)
+                    and ray_backend.node_lost(node)
+                ):
+                    error = _task_error(jobs[k], exc)
+                    finish(k, JobResult(jobs[k], error=error, node_retries=tries[k]))
+                    continue
+                # Lost with its node: what reached this machine is what the run continues from.
+                if latest is not None and where is not None and not where[2]:
+                    rundir.write_files(Path(jobs[k].out), latest[1])
+                tries[k] += 1
+                lost_on[k].append(ray_backend.node_address(node) if node else "?")
+                done_rows = _rows_kept(Path(jobs[k].out))
+                if tries[k] > max_node_retries:
+                    error = _lost_error(jobs[k], lost_on[k], max_node_retries)
+                    finish(k, JobResult(jobs[k], error=error, node_retries=max_node_retries))
+                    continue
+                if on_retry is not None:
+                    on_retry(
                         jobs[k],
-                        error=f"the Ray worker of run {jobs[k].name} died "
-                        f"({type(exc).__name__}); a rollout that kills its process? Run it with "
-                        "workers > 1 to find the candidate",
-                    ),
-                )
+                        tries[k],
+                        f"run {jobs[k].name} was lost with its Ray node "
+                        f"({lost_on[k][-1]}, {type(exc).__name__}); started again "
+                        f"({tries[k]} of {max_node_retries}), continuing after "
+                        f"{done_rows} generation(s)",
+                    )
+                submit(k)
                 continue
             if files:
                 rundir.write_files(Path(jobs[k].out), files)
-            finish(k, result)
+            if sink is not None:  # the copy it may hold is not needed any more
+                with contextlib.suppress(Exception):
+                    sink.take.remote(k)
+            finish(k, replace(result, node_retries=tries[k]) if tries[k] else result)
     finally:
         for ref in pending:
             with contextlib.suppress(Exception):
                 ray.cancel(ref, force=True)
+        if sink is not None:
+            with contextlib.suppress(Exception):
+                ray.kill(sink)
         for path, _ in probes.values():
             Path(path).unlink(missing_ok=True)
+
+
+def _make_sink(ray: Any) -> Any:
+    """The sweep's :class:`_RunFiles` actor, on this process's node (no CPU reserved: a node
+    that lives as long as the sweep; a soft affinity would let Ray place it on any node); None
+    when it cannot be made (runs lost with a node then restart from what their folder holds
+    here)."""
+    try:
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        node = ray.get_runtime_context().get_node_id()
+        cls = ray.remote(num_cpus=0, max_restarts=0)(_RunFiles)
+        return cls.options(
+            scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False)
+        ).remote()
+    except Exception:
+        return None
+
+
+def _take(
+    ray: Any, sink: Any, key: int
+) -> tuple[tuple[int, str | None, bool] | None, tuple[int, dict[str, bytes]] | None]:
+    """Where job ``key``'s latest task ran (its try, node, whether it wrote the folder itself)
+    and the latest files it sent back (its try, the files); Nones when unknown."""
+    if sink is None:
+        return None, None
+    try:
+        where, latest = ray.get(sink.take.remote(key), timeout=60)
+    except Exception:
+        return None, None
+    return where, latest
+
+
+def _rows_kept(out: Path) -> int:
+    """Generations a resume of ``out`` keeps (its history rows; the one past the checkpoint, if
+    any, is recomputed)."""
+    try:
+        rows, _ = rundir.read_history(out / rundir.HISTORY_FILE)
+    except OSError:
+        return 0
+    return len(rows)
+
+
+def _task_error(job: Job, exc: BaseException) -> str:
+    """The error of a job whose Ray task failed otherwise than by losing its node."""
+    import ray
+
+    if isinstance(exc, ray.exceptions.WorkerCrashedError):
+        return (
+            f"the Ray worker of run {job.name} died ({type(exc).__name__}); a rollout that kills "
+            "its process? Run it with workers > 1 to find the candidate"
+        )
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    return f"the Ray task of run {job.name} failed ({type(exc).__name__}: {first})"
+
+
+def _lost_error(job: Job, nodes: Sequence[str], retries: int) -> str:
+    """The error of a job lost with its node once more than it may be retried."""
+    return (
+        f"run {job.name} was lost with its Ray node {len(nodes)} times (on "
+        f"{', '.join(nodes)}): started again {retries} times on another node, each time "
+        "continuing from the last checkpoint its run folder here held; gave up "
+        f"(max_node_retries={retries}); its folder holds what was done, to resume"
+    )
 
 
 def describe_failures(results: Iterable[JobResult]) -> list[str]:
