@@ -64,6 +64,15 @@ def _one_error_line(capsys: pytest.CaptureFixture[str], *needles: str) -> str:
             ],
             ["at most 100000"],
         ),
+        ([*RUN, "--verbose"], ["--verbose applies to --backend ray"]),
+        (
+            [
+                *["compare", "--algos", "cmaes", "--envs", ENV, "--budget", "20"],
+                "--max-node-retries",
+                "2",
+            ],
+            ["--max-node-retries takes a non-negative integer, with --backend ray"],
+        ),
     ],
 )
 def test_bad_input_is_one_error_line(
@@ -183,3 +192,34 @@ def test_rollout_timeout_fails_hung_rollouts_and_sigterm_exits_143(tmp_path: Pat
     assert proc.wait(timeout=15) == 143
     err = proc.stderr.read().strip() if proc.stderr else ""
     assert err.splitlines() == ["rcnmp-opt: terminated (continue a run folder with --resume)"]
+
+
+def test_compare_lists_the_runs_started_again_after_a_lost_node_in_its_summary(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """What the sweep reports about node losses (see tests/test_ray.py) reaches summary.md and
+    the terminal; a run that gave up after its retries is a failed run (exit 1)."""
+    from dataclasses import replace
+
+    from rcnmp_opt.running import sweep
+
+    real = sweep.run_sweep
+
+    def lossy(jobs, **kwargs):  # type: ignore[no-untyped-def]
+        results = real(jobs, **{k: v for k, v in kwargs.items() if k not in ("on_retry",)})
+        kwargs["on_retry"](jobs[0], 1, f"run {jobs[0].name} was lost with its Ray node")
+        return [
+            replace(results[0], node_retries=1),
+            replace(results[1], error="lost with its Ray node 4 times", node_retries=3),
+        ]
+
+    monkeypatch.setattr(sweep, "run_sweep", lossy)
+    out = tmp_path / "cmp"
+    argv = ["compare", "--algos", "cmaes", "--envs", ENV, "--seeds", "0-1", "--budget", "20"]
+    assert main([*argv, "--out", str(out)]) == 1
+    summary = (out / "summary.md").read_text()
+    assert "Runs that failed (1 of 2)" in summary and "lost with its Ray node 4 times" in summary
+    assert "Runs started again after losing their Ray node (1):" in summary
+    assert "seed 0: 1 time(s)" in summary
+    captured = capsys.readouterr()
+    assert "was lost with its Ray node" in captured.out + captured.err

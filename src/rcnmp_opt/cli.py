@@ -261,6 +261,8 @@ def _connect_ray(args: argparse.Namespace) -> bool:
     if args.backend != "ray":
         if args.address is not None:
             raise UsageError("--address applies to --backend ray")
+        if args.verbose:
+            raise UsageError("--verbose applies to --backend ray")
         return False
     from rcnmp_opt.running import ray_backend
 
@@ -268,7 +270,7 @@ def _connect_ray(args: argparse.Namespace) -> bool:
         ray_backend.require_ray()
     except ImportError as exc:
         raise UsageError(str(exc)) from None
-    return ray_backend.init_ray(args.address)
+    return ray_backend.init_ray(args.address, verbose=True if args.verbose else None)
 
 
 def _shutdown_ray(started: bool) -> None:
@@ -431,6 +433,10 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         raise UsageError(f"--jobs must be a positive integer, got {args.jobs!r}")
     if args.backend == "ray" and args.jobs != 1:
         raise UsageError("--jobs applies to --backend process (Ray schedules the runs itself)")
+    if args.max_node_retries is not None and (
+        args.backend != "ray" or args.max_node_retries < 0
+    ):
+        raise UsageError("--max-node-retries takes a non-negative integer, with --backend ray")
     for a in algos:
         if a not in ALGORITHMS:
             raise UsageError(f"unknown algorithm {a!r}; known algorithms: {', '.join(ALGORITHMS)}")
@@ -480,6 +486,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
             check_code=False,
             on_done=lambda *_: outer.update(1),
             callbacks=bars,
+            max_node_retries=3 if args.max_node_retries is None else args.max_node_retries,
+            on_retry=None if args.quiet else (lambda _job, _n, msg: outer.write(msg)),
         )
     finally:
         outer.close()
@@ -493,6 +501,11 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         with open(out / "summary.md", "a") as f:
             f.write(f"\nRuns that failed ({len(failed_runs)} of {len(results)}):\n\n")
             f.writelines(f"- {r.job.name}: {r.error}\n" for r in failed_runs)
+    retried = [r for r in results if r.ok and r.node_retries]
+    if retried:
+        with open(out / "summary.md", "a") as f:
+            f.write(f"\nRuns started again after losing their Ray node ({len(retried)}):\n\n")
+            f.writelines(f"- {r.job.name}: {r.node_retries} time(s)\n" for r in retried)
     figures = plot_dir(out) if finished else []
     failed_rollouts = sum(r.failed_rollouts for r in finished)
     if not args.quiet:
@@ -641,7 +654,13 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--address",
             help="with --backend ray: the cluster to join (auto, HOST:6379 or ray://HOST:10001; "
-            "default: start a local Ray)",
+            "default: start a local Ray of this command's own, whatever else runs here)",
+        )
+        p.add_argument(
+            "--verbose",
+            action="store_true",
+            help="with --backend ray: let Ray's own log lines through (default quiet; also "
+            "RCNMP_RAY_VERBOSE=1)",
         )
 
     from rcnmp_opt.algorithms import ALGORITHMS
@@ -724,6 +743,13 @@ def build_parser() -> argparse.ArgumentParser:
         p,
         "--jobs runs at a time on this machine",
         "every run a Ray task reserving --workers CPUs; the run folders are gathered here",
+    )
+    p.add_argument(
+        "--max-node-retries",
+        type=int,
+        metavar="N",
+        help="with --backend ray: times a run lost with its node is started again on another "
+        "node, from its last checkpoint (default 3)",
     )
     p.add_argument("--resume", action="store_true", help="continue (or skip) existing runs")
     common(p)
