@@ -433,9 +433,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         raise UsageError(f"--jobs must be a positive integer, got {args.jobs!r}")
     if args.backend == "ray" and args.jobs != 1:
         raise UsageError("--jobs applies to --backend process (Ray schedules the runs itself)")
-    if args.max_node_retries is not None and (
-        args.backend != "ray" or args.max_node_retries < 0
-    ):
+    if args.max_node_retries is not None and (args.backend != "ray" or args.max_node_retries < 0):
         raise UsageError("--max-node-retries takes a non-negative integer, with --backend ray")
     for a in algos:
         if a not in ALGORITHMS:
