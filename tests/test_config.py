@@ -47,6 +47,10 @@ def test_unknown_or_invalid_settings_are_refused_by_name() -> None:
         RCNMPConfig(mutation_sigma=-1.0)
     with pytest.raises(ValueError, match=r"^latent_sampling must be one of"):
         RCNMPConfig(latent_sampling="wide")
+    with pytest.raises(ValueError, match=r"^units must be one of"):
+        RCNMPConfig(units="metres")
+    with pytest.raises(ValueError, match=r"^mutation_max must be at least mutation_sigma \(0.1\)"):
+        RCNMPConfig(mutation_max=0.05)
 
 
 def test_presets_are_data_and_chosen_explicitly() -> None:

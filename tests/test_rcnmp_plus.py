@@ -382,3 +382,75 @@ def test_the_late_training_budget_applies_from_its_generation() -> None:
     opt = _told(train_steps_first=7, train_steps=5, train_steps_late=2, train_late_generation=3,
                 generations=5)  # fmt: skip
     assert opt.trained_steps == 7 + 5 + 5 + 2 + 2
+
+
+def test_the_one_fifth_rule_grows_past_sigma_up_to_mutation_max() -> None:
+    opt = _told(mutation_sigma=0.1, mutation_min=0.001, mutation_max=0.4)
+    for level, expected in enumerate((0.1 * np.exp(0.5), 0.1 * np.exp(1.0), 0.4), start=1):
+        cands = opt.ask()
+        opt.tell(cands, [1e6 * level + k for k in range(len(cands))])  # all beat the elite
+        assert opt.step_size.sigma == pytest.approx(expected)
+    capped = _told(mutation_sigma=0.1, mutation_min=0.001)  # None: never above sigma
+    cands = capped.ask()
+    capped.tell(cands, [1e6] * len(cands))
+    assert capped.step_size.sigma == 0.1
+    with pytest.raises(ValueError, match="mutation_max must be at least mutation_sigma"):
+        RCNMPConfig(mutation_sigma=0.2, mutation_max=0.1)
+
+
+class _Scaled:
+    """The bottle task with its action in other units: trajectories ``factor`` times larger (a
+    task in millimetres instead of metres), handed back to the task divided by ``factor``."""
+
+    def __init__(self, factor: float) -> None:
+        import gymnasium as gym
+
+        import rcnmp_opt  # noqa: F401  (registers the environments)
+
+        self.factor = factor
+        self.env = gym.make("rcnmp/BottlePassing2D-v0")
+        space = self.env.action_space
+        self.low, self.high = space.low * factor, space.high * factor
+        _, info = self.env.reset(seed=0)
+        self.initial = info["initial_trajectory"] * factor
+
+    def reward(self, trajectory: np.ndarray) -> float:
+        self.env.reset(seed=0)
+        return float(self.env.step(trajectory / self.factor)[1])
+
+
+def _scaled_run(factor: float, generations: int, **settings) -> tuple[list, list]:
+    task = _Scaled(factor)
+    opt = RCNMPOptimizer(
+        task.initial,
+        seed=3,
+        bounds=(task.low, task.high),
+        population_size=10,
+        train_steps=10,
+        train_steps_first=10,
+        **TINY,
+        **settings,
+    )
+    trajectories, rewards = [], []
+    for _ in range(generations):
+        cands = opt.ask()
+        told = [task.reward(c.trajectory) for c in cands]
+        opt.tell(cands, told)
+        trajectories.append(np.stack([c.trajectory for c in cands]) / factor)
+        rewards.append(told)
+    return trajectories, rewards
+
+
+def test_action_range_units_optimize_the_same_in_any_unit_system() -> None:
+    """The same task in two unit systems (x8, exact in binary floating point, and x1000, metres
+    to millimetres) gives the same optimization in normalized terms with units="action_range";
+    with trajectory units the noise is 8 times too small in the scaled task, and it differs."""
+    base, base_rewards = _scaled_run(1.0, 3, units="action_range")
+    eight, eight_rewards = _scaled_run(8.0, 3, units="action_range")
+    for a, b in zip(base, eight, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert base_rewards == eight_rewards
+    milli, _ = _scaled_run(1000.0, 1, units="action_range")
+    np.testing.assert_allclose(milli[0], base[0], rtol=0, atol=1e-12)
+    absolute, _ = _scaled_run(8.0, 1, units="trajectory")
+    assert not np.allclose(absolute[0], _scaled_run(1.0, 1, units="trajectory")[0][0])

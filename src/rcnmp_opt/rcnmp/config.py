@@ -41,6 +41,7 @@ from rcnmp_opt.rcnmp.strategies import (
     NORMALIZATIONS,
     REWARD_CONDITIONS,
     STEP_SIZES,
+    UNITS,
 )
 
 __all__ = [
@@ -133,7 +134,7 @@ class TrainingSettings(SettingsGroup):
     normalization: Literal["none", "mean", "best"] = "best"
     """Model raw trajectories ("none", paper) or deviations from the buffer's mean or best."""
     normalization_floor: float = 0.01
-    """Smallest spread that normalization divides by, in trajectory units."""
+    """Smallest spread that normalization divides by, in ``units``."""
 
     def __post_init__(self) -> None:
         check_number(self, "beta")
@@ -215,6 +216,7 @@ class MutationSettings(SettingsGroup):
         "sigma": "mutation_sigma",
         "decay": "mutation_decay",
         "sigma_min": "mutation_min",
+        "sigma_max": "mutation_max",
         "adaptation": "mutation_adaptation",
         "adaptation_rate": "mutation_adaptation_rate",
         "knots": "mutation_knots",
@@ -226,11 +228,13 @@ class MutationSettings(SettingsGroup):
     enabled: bool = True
     """Mutate every candidate (ablation switch, paper Fig. 4)."""
     sigma: float = 0.1
-    """Noise knots' standard deviation at generation 0, in trajectory units (paper: 0.1)."""
+    """Noise knots' standard deviation at generation 0, in ``units`` (paper: 0.1)."""
     decay: float = 0.002
     """Linear decay of sigma per generation under the schedule (paper, bottle: 0.002)."""
     sigma_min: float = 0.01
     """Smallest noise (paper, bottle: 0.01)."""
+    sigma_max: float | None = None
+    """Largest noise the 1/5th rule may grow to (None: sigma, so it only shrinks)."""
     adaptation: Literal["schedule", "one_fifth"] = "one_fifth"
     """Noise follows the paper's schedule, or Rechenberg's 1/5th success rule."""
     adaptation_rate: float = 0.5
@@ -252,6 +256,11 @@ class MutationSettings(SettingsGroup):
         for name in ("sigma", "decay", "sigma_min", "adaptation_rate", "crossover_scale"):
             check_number(self, name)
         check_number(self, "initial_sigma", optional=True)
+        check_number(self, "sigma_max", optional=True)
+        if self.sigma_max is not None and self.sigma_max < self.sigma:
+            raise ValueError(
+                f"mutation_max must be at least mutation_sigma ({self.sigma}), got {self.sigma_max}"
+            )
         check_choice(self, "adaptation", STEP_SIZES)
         check_positive_int(self, "knots")
         if not 1 <= self.degree < self.knots:
@@ -302,7 +311,13 @@ class ReplaySettings(SettingsGroup):
 class RCNMPConfig(BaseConfig):
     """Every setting of RC-NMP. Defaults: RC-NMP+ on the paper's bottle-passing settings;
     :meth:`paper` is the published method. Flat names work everywhere a setting is named:
-    ``RCNMPConfig(mutation_sigma=0.2)``."""
+    ``RCNMPConfig(mutation_sigma=0.2)``.
+
+    With ``units="action_range"``, ``mutation_sigma``, ``mutation_min``, ``mutation_max``,
+    ``mutation_decay``, ``initial_noise`` and ``normalize_floor`` are fractions of each
+    dimension's action-box extent ``high - low`` (its smallest over time; 1 where unbounded)
+    instead of trajectory units, so the same settings suit a task in metres and one in
+    millimetres (``docs/method.md``)."""
 
     population_size: int = 40
     """Candidates per generation: decoded samples plus crossover children (paper: 20 + 20)."""
@@ -312,6 +327,8 @@ class RCNMPConfig(BaseConfig):
     """Torch intra-op threads while training and decoding (None: leave torch's setting)."""
     device: str = "cpu"
     """Torch device: "cpu", "cuda[:N]" or "auto" (CUDA when available)."""
+    units: Literal["trajectory", "action_range"] = "trajectory"
+    """Unit of the noise scales and floors: the task's ("trajectory") or the action range's."""
     model: ModelSettings = ModelSettings()
     """The network."""
     training: TrainingSettings = TrainingSettings()
@@ -327,6 +344,7 @@ class RCNMPConfig(BaseConfig):
         super().__post_init__()
         check_positive_int(self, "elite_count")
         check_int(self, "num_threads", 1, optional=True)
+        check_choice(self, "units", UNITS)
         if not isinstance(self.device, str) or (
             self.device not in ("cpu", "cuda", "auto") and not self.device.startswith("cuda:")
         ):

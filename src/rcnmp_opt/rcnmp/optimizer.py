@@ -45,6 +45,7 @@ from rcnmp_opt.rcnmp.strategies import (
     REWARD_CONDITIONS,
     STEP_SIZES,
     Normalizer,
+    unit_scale,
 )
 
 __all__ = ["RCNMPConfig", "RCNMPOptimizer"]
@@ -125,7 +126,11 @@ class RCNMPOptimizer(BaseOptimizer):
             keep_top=r.keep_elite,
         )
         self.times = torch.linspace(0.0, 1.0, self.horizon, dtype=torch.float32)
-        self.normalizer = Normalizer(c.training.normalization, c.training.normalization_floor)
+        self.unit = unit_scale(c.units, self.low, self.high)
+        """array (d,): one unit of the scales (``units``) in trajectory units, per dimension."""
+        self.normalizer = Normalizer(
+            c.training.normalization, c.training.normalization_floor * self.unit
+        )
         self.reward_condition = REWARD_CONDITIONS[c.training.reward_condition]
         self.latent_sampler = LATENT_SAMPLERS[c.population.latents](c.population)
         self.step_size = STEP_SIZES[c.mutation.adaptation](c.mutation)
@@ -193,12 +198,14 @@ class RCNMPOptimizer(BaseOptimizer):
     def _noise(self, n: int, sigma: float | np.ndarray, n_knots: int | None = None) -> np.ndarray:
         m = self.config.mutation
         knots = m.knots if n_knots is None else n_knots
-        return smooth_noise(
+        noise = smooth_noise(
             self.rng, n, self.horizon, self.dim, sigma, n_knots=knots, degree=m.degree
         )
+        return noise * self.unit
 
     def current_mutation_scale(self) -> float:
-        """The mutation noise of the generation being proposed (trajectory units)."""
+        """The mutation noise of the generation being proposed (in ``units``: trajectory units
+        by default, else fractions of each dimension's action range, :attr:`unit`)."""
         return self.step_size.scale(self.generation)
 
     # ------------------------------------------------------------------ the model

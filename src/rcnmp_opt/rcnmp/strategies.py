@@ -83,6 +83,24 @@ REWARD_CONDITIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
 
 # ------------------------------------------------------------------------ normalization
 
+UNITS = ("trajectory", "action_range")
+"""``units``: what the absolute scales are measured in (see :func:`unit_scale`)."""
+
+
+def unit_scale(units: str, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """The size of one unit of the scales, per task-space dimension, shape (d,): ones for
+    ``"trajectory"``; for ``"action_range"`` the extent ``high - low`` of the action box
+    (bounds of shape (T, d)), its smallest over time, and 1 where it is unbounded or empty."""
+    if units not in UNITS:
+        raise ValueError(f"units must be one of {UNITS}, got {units!r}")
+    dim = low.shape[-1]
+    if units == "trajectory":
+        return np.ones(dim)
+    extent = (np.asarray(high, np.float64) - np.asarray(low, np.float64)).reshape(-1, dim)
+    per_dim = extent.min(axis=0)
+    return np.where(np.isfinite(per_dim) & (per_dim > 0), per_dim, 1.0)
+
+
 NORMALIZATIONS = ("none", "mean", "best")
 """``training.normalization``: raw trajectories, or deviations from the buffer's per-time mean
 or from its best trajectory, divided by their spread per dimension."""
@@ -95,10 +113,11 @@ class Normalizer:
     training are mapped back with the same fit. ``mode="none"`` leaves values as they are.
     """
 
-    def __init__(self, mode: str, floor: float) -> None:
+    def __init__(self, mode: str, floor: float | np.ndarray) -> None:
         if mode not in NORMALIZATIONS:
             raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {mode!r}")
         self.mode, self.floor = mode, floor
+        """The smallest spread divided by: a number or one per dimension (d,)."""
         self.mean: np.ndarray | None = None
         """array (T, d): the reference subtracted (per time point)."""
         self.scale: np.ndarray | None = None
@@ -211,7 +230,7 @@ class StepSize(Protocol):
     """The mutation's noise over generations."""
 
     def scale(self, generation: int) -> float:
-        """The noise of the generation being proposed (trajectory units)."""
+        """The noise of the generation being proposed (in ``units``)."""
         ...
 
     def adapt(self, rewards: np.ndarray, threshold: float) -> None:
@@ -246,7 +265,7 @@ class ScheduledStepSize:
 class OneFifthRule:
     """Rechenberg's 1/5th success rule (RC-NMP+): a candidate succeeds when it beats the elite's
     worst reward; ``sigma *= exp(adaptation_rate * (p - 0.2) / 0.8)`` with ``p`` the share that
-    succeeded, kept in ``[sigma_min, sigma]``."""
+    succeeded, kept in ``[sigma_min, sigma_max]`` (``sigma_max`` None: ``sigma``)."""
 
     def __init__(self, settings: MutationSettings) -> None:
         self.settings = settings
@@ -263,7 +282,8 @@ class OneFifthRule:
         s = self.settings
         self.success_rate = float(np.mean(rewards > threshold))
         step = s.adaptation_rate * (self.success_rate - 0.2) / 0.8
-        self.sigma = float(np.clip(self.sigma * np.exp(step), s.sigma_min, s.sigma))
+        top = s.sigma if s.sigma_max is None else s.sigma_max
+        self.sigma = float(np.clip(self.sigma * np.exp(step), s.sigma_min, top))
 
     def state_dict(self) -> dict[str, Any]:
         return {"mutation_sigma": self.sigma, "success_rate": self.success_rate}

@@ -1,0 +1,113 @@
+"""RC-NMP+ against CMA-ES on tasks in a user's own units, with each one's defaults.
+
+Two tasks the package was not designed on:
+
+- ``arm``: ``ViaArm3-v0`` from ``examples/mytasks.py``, joint angles of a 3-link planar arm in
+  radians (action box [-pi, pi], 100 x 3), reward minus the hand's distance (m) to two via points;
+- ``reacher``: Gymnasium's ``Reacher-v5`` wrapped by :class:`rcnmp_opt.envs.OpenLoop` as a
+  50-step open-loop torque trajectory (N m, box [-1, 1]), reward the episode's return.
+
+Each method runs ``--budget`` rollouts per seed from ``from_env(env, seed=s)`` with the defaults,
+and the RC-NMP variants of :data:`VARIANTS` change only what they name (``docs/method.md``,
+"Scale-free settings"). Prints one line per run and a table: mean best reward over the seeds
+(higher is better), its standard error and seconds per run.
+
+    .venv/bin/python benchmarks/user_tasks.py                       # both tasks, 3 seeds
+    .venv/bin/python benchmarks/user_tasks.py --tasks arm --methods cmaes,rcnmp-range --seeds 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+from _common import command_line, machine_line, standard_error
+
+from rcnmp_opt import RCNMPOptimizer, rollout
+from rcnmp_opt.baselines import CMAES
+from rcnmp_opt.envs import OpenLoop
+
+RANGE = {  # noise in fractions of the action range
+    "units": "action_range",
+    "mutation_sigma": 0.05,
+    "initial_noise": 0.075,
+    "mutation_min": 0.005,
+    "normalize_floor": 0.005,
+}
+VARIANTS: dict[str, dict[str, Any]] = {
+    "rcnmp": {},
+    "rcnmp-grow": {"mutation_max": 0.4},
+    "rcnmp-range": RANGE,
+    "rcnmp-range-pop20": {**RANGE, "population_size": 20},
+}
+
+
+def _register_my_tasks() -> None:
+    path = Path(__file__).resolve().parents[1] / "examples" / "mytasks.py"
+    spec = importlib.util.spec_from_file_location("mytasks", path)
+    assert spec is not None and spec.loader is not None
+    spec.loader.exec_module(importlib.util.module_from_spec(spec))  # registers ViaArm3-v0
+
+
+TASKS: dict[str, Callable[[], gym.Env]] = {
+    "arm": lambda: gym.make("ViaArm3-v0"),
+    "reacher": lambda: OpenLoop("Reacher-v5", 50),
+}
+
+
+def run(task: str, method: str, seed: int, budget: int) -> tuple[float, float]:
+    """Best reward and seconds of one run."""
+    env = TASKS[task]()
+    start = time.perf_counter()
+    if method == "cmaes":
+        opt: Any = CMAES.from_env(env, seed=seed, max_evaluations=budget)
+    else:
+        opt = RCNMPOptimizer.from_env(env, seed=seed, max_evaluations=budget, **VARIANTS[method])
+    while not opt.stop():
+        cands = opt.ask()
+        opt.tell(cands, [rollout(env, c.trajectory, seed=0).reward for c in cands])
+    env.close()
+    return float(opt.result.best_reward), time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tasks", default="arm,reacher", help=f"of {', '.join(TASKS)}")
+    methods = ",".join(["cmaes", *VARIANTS])
+    parser.add_argument("--methods", default=methods, help=f"of {methods}")
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--budget", type=int, default=400, help="rollouts per run")
+    args = parser.parse_args()
+    tasks, names = args.tasks.split(","), args.methods.split(",")
+    for given, known, what in ((tasks, TASKS, "task"), (names, ["cmaes", *VARIANTS], "method")):
+        unknown = [x for x in given if x not in known]
+        if unknown:
+            parser.error(f"unknown {what} {unknown}; expected some of {', '.join(known)}")
+    _register_my_tasks()
+    print(command_line())
+    print(machine_line())
+    rows = []
+    for task in tasks:
+        for method in names:
+            bests, seconds = [], []
+            for seed in range(args.seeds):
+                best, sec = run(task, method, seed, args.budget)
+                print(f"{task} {method} seed {seed}: best {best:.4f} ({sec:.1f} s)", flush=True)
+                bests.append(best)
+                seconds.append(sec)
+            rows.append((task, method, bests, statistics.mean(seconds)))
+    print(f"\n| task | method | mean best of {args.seeds} seeds | s.e. | s / run |")
+    print("|---|---|---|---|---|")
+    for task, method, bests, sec in rows:
+        se = standard_error(bests)
+        print(f"| {task} | {method} | {statistics.mean(bests):.3f} | {se:.3f} | {sec:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
