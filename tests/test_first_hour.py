@@ -105,6 +105,7 @@ def test_the_fidelity_panel_says_what_it_shows() -> None:
     "example",
     [
         ["own_env_ask_tell.py", "--budget", "20"],
+        ["open_loop.py", "--budget", "20", "--horizon", "10"],
         ["compare_baselines.py", "--budget", "20", "--seeds", "1", "--jobs", "2"],
         ["ray_sweep.py", "--budget", "20"],
     ],
