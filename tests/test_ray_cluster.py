@@ -324,7 +324,10 @@ def test_a_sweep_survives_the_loss_of_a_node(cluster: Cluster, tmp_path: Path) -
         for s in SEEDS:
             assert _rows(root / f"seed{s}") == want[s], (mode, s)
         kept = [int(m.rsplit("continuing after ", 1)[1].split()[0]) for m in retries]
-        assert all(k >= 2 for k in kept), retries  # continued, not restarted
+        # Continued, not restarted: the run the killer saw had written 2 generations or more,
+        # of which the driver holds all (shared folder) or all but the last (shipped files). A
+        # second run lost with the node may have had less to keep.
+        assert max(kept) >= (2 if mode == "shared" else 1), retries
         if mode == "shared":
             assert kill.folders and all(f.parent == root for f in kill.folders)
         lost = [d - k for d, k in zip(kill.rows_done, kept, strict=False)]
