@@ -14,13 +14,16 @@ beside the package's fast preset, on the paper's experiments:
   paper: crossover speeds up the early phase; "perfect trajectories" for few points).
 
 ``--variants a,b`` adds one-at-a-time changes on top of the original-budget preset (see
-:data:`VARIANTS`) to find what a gap depends on. Every run is a sweep job (reused when finished,
+:data:`VARIANTS`) to find what a gap depends on: on the first ``--variant-seeds`` IV.C seeds and
+the first ``--variant-tasks`` two-point IV.B tasks. Every run is a sweep job (reused when finished,
 resumed when killed: ``docs/benchmarks.md``). Writes ``summary.md``, ``summary.csv``,
 ``ivc_curve.png`` and ``ivb_curve.png`` under ``--out``; run folders under ``<out>/runs/``
 (git-ignored).
 
     .venv/bin/python benchmarks/paper_original_budget.py --jobs 2           # 20 seeds, 2 x 10 tasks
     .venv/bin/python benchmarks/paper_original_budget.py --seeds 4 --tasks 2 --jobs 2
+    .venv/bin/python benchmarks/paper_original_budget.py --jobs 2 --variants lr-1e-4,all-targets \
+        --variant-seeds 0 --variant-tasks 4
 """
 
 from __future__ import annotations
@@ -102,6 +105,17 @@ def _jobs(
         for n in (2, 3)
         for k in range(args.tasks)
     ]
+    for name in variants:  # two points: where the paper reports "perfect trajectories"
+        m = Method(
+            f"original budget, {name}", "rcnmp", VARIANTS[name], preset="via_points_paper-original"
+        )
+        ivb += [
+            (
+                f"original+{name}",
+                m.job(VIA, k, VIA_BUDGET, out / "ivb" / name / "n2" / f"task{k}", {"n_points": 2}),
+            )
+            for k in range(min(args.tasks, args.variant_tasks))
+        ]
     return ivc, ivb
 
 
@@ -150,6 +164,8 @@ def summarize(ivc: list[dict[str, Any]], ivb: list[dict[str, Any]]) -> list[dict
     for key in dict.fromkeys(r["key"] for r in ivb):
         for n in (2, 3):
             sel = [r for r in ivb if r["key"] == key and r["env_kwargs"]["n_points"] == n]
+            if not sel:  # a variant runs two points only
+                continue
             final = [-r["best_reward"] / n for r in sel]
             early = [_error_at(load_run(r["out"], population=False), EARLY, n) for r in sel]
             table.append(
@@ -235,8 +251,8 @@ def plot(ivc: list[dict[str, Any]], ivb: list[dict[str, Any]], out: Path) -> Non
     fig, axes = figure((6.0, 4.2))
     ax = axes[0, 0]
     ax.set_yscale("log")
-    for i, key in enumerate(dict.fromkeys(r["key"] for r in ivb)):
-        sel = [r for r in ivb if r["key"] == key]
+    for i, key in enumerate(k for k in dict.fromkeys(r["key"] for r in ivb) if k in IVB):
+        sel = [r for r in ivb if r["key"] == key]  # variants (two points only) in the table
         curves = []
         for r in sel:
             x, y = best_curve(load_run(r["out"], population=False))
@@ -256,6 +272,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--tasks", type=int, default=10, help="IV.B tasks per number of points")
     p.add_argument("--variants", default="", help=f"one-at-a-time changes: {','.join(VARIANTS)}")
     p.add_argument("--variant-seeds", type=int, default=5, help="IV.C seeds of each variant")
+    p.add_argument(
+        "--variant-tasks", type=int, default=0, help="IV.B two-point tasks of each variant"
+    )
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel")
     p.add_argument("--keep", action="store_true", help="reuse runs made by other package code")
     p.add_argument("--out", default="benchmarks/results/original_budget")
