@@ -235,8 +235,8 @@ def bench_command(repeats: int, use_ray: bool) -> None:
     scratch = Path(tempfile.mkdtemp(prefix="bench-scale-"))
     try:
         for k in range(repeats):
-            for name, extra in variants.items():
-                out = scratch / f"{k}-{len(times[name])}-{name.split()[-1]}"
+            for i, (name, extra) in enumerate(variants.items()):
+                out = scratch / f"repeat{k}-variant{i}"  # a fresh folder for every command
                 start = time.perf_counter()
                 subprocess.run([*base, *extra, "--out", str(out)], check=True)
                 times[name].append(time.perf_counter() - start)
