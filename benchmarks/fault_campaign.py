@@ -188,7 +188,14 @@ def _start(argv: list[str]) -> subprocess.Popen[bytes]:
         stderr=subprocess.PIPE,
         env=_cli_env(),
         start_new_session=True,  # its own session: what it leaves is found, and only that
+        preexec_fn=_sigint_default,
     )
+
+
+def _sigint_default() -> None:
+    """In the child: SIGINT's default action even when the campaign runs as a background job
+    (which a shell starts with SIGINT ignored, and the runs would inherit it)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 class Tally:

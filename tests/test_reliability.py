@@ -353,6 +353,12 @@ def _session(sid: int) -> list[int]:
     return out
 
 
+def _sigint_as_from_a_terminal() -> None:
+    """In the child before exec: SIGINT's default action, whatever this process inherited (a
+    shell starts background jobs, and so a CI script's whole tree, with SIGINT ignored)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start_hung_run(tmp_path: Path, backend: str = "workers=2") -> subprocess.Popen[bytes]:
     """A run whose rollouts all hang, in a session of its own, once its workers are busy."""
     script = tmp_path / "run.py"
@@ -360,8 +366,9 @@ def _start_hung_run(tmp_path: Path, backend: str = "workers=2") -> subprocess.Po
     script.write_text(_RUN_WITH_WORKERS.format(tests=str(HERE), out=out, backend=backend))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), *sys.path])}
     proc = subprocess.Popen(
-        [sys.executable, str(script)], stderr=subprocess.PIPE, start_new_session=True, env=env
-    )
+        [sys.executable, str(script)], stderr=subprocess.PIPE, start_new_session=True, env=env,
+        preexec_fn=_sigint_as_from_a_terminal,
+    )  # fmt: skip
     deadline = time.monotonic() + 120
     # main, forkserver, 2 workers (and a resource tracker); on Ray many more
     while len(_session(proc.pid)) < (4 if backend == "workers=2" else 8):
