@@ -170,3 +170,24 @@ class EpisodicTrajectoryEnv(gym.Env[np.ndarray, np.ndarray]):
             )
         clipped = np.clip(trajectory, self.action_space.low, self.action_space.high)
         return clipped, bool(np.any(clipped != trajectory))
+
+    def _validate_references(self, references: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        """The batched ``_validate_action`` of a ``score``: references (N, T, d) or (T, d).
+
+        Returns:
+            the clipped float64 references (the shape given) and, per reference, whether any
+            value was clipped.
+
+        Raises:
+            ValueError: wrong shape, NaN or inf.
+        """
+        refs = np.asarray(references, dtype=np.float64)
+        shape = self.action_space.shape
+        if refs.shape[-2:] != shape or refs.ndim not in (2, 3):
+            raise ValueError(
+                f"references must have shape (N, {shape[0]}, {shape[1]}), got {refs.shape}"
+            )
+        if not np.all(np.isfinite(refs)):
+            raise ValueError(f"references of shape {refs.shape} contain NaN or inf")
+        clipped_refs = np.clip(refs, self.action_space.low, self.action_space.high)
+        return clipped_refs, np.any(clipped_refs != refs, axis=(-2, -1))

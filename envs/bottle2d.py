@@ -131,14 +131,7 @@ class BottlePassing2DEnv(EpisodicTrajectoryEnv):
             rewards, shape (N,), and a dict of arrays with the ``step`` info keys, each with
             leading dimension N (``executed`` is (N, T, 2)).
         """
-        refs = np.asarray(references, dtype=np.float64)
-        shape = self.action_space.shape
-        if refs.shape[-2:] != shape or refs.ndim not in (2, 3):
-            raise ValueError(f"references must have shape (N, {shape[0]}, 2), got {refs.shape}")
-        if not np.all(np.isfinite(refs)):
-            raise ValueError(f"references of shape {refs.shape} contain NaN or inf")
-        clipped_refs = np.clip(refs, self.action_space.low, self.action_space.high)
-        clipped = np.any(clipped_refs != refs, axis=(-2, -1))
+        clipped_refs, clipped = self._validate_references(references)
         executed = self.controller.execute(clipped_refs, start=self.start, goal=self.goal)
         n_down = discs_hit(executed, self.bottles, self.radius).sum(axis=-1)
         crossings = gap_crossings(executed, self.bottles, self.radius)

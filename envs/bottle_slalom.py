@@ -186,16 +186,9 @@ class BottleSlalom2DEnv(EpisodicTrajectoryEnv):
             rewards, shape (N,), and a dict of arrays with the ``step`` info keys, each with
             leading dimension N (``executed`` is (N, T, 2), ``gate_crossings`` (N, n_gates)).
         """
-        refs = np.asarray(references, dtype=np.float64)
-        shape = self.action_space.shape
-        if refs.shape[-2:] != shape or refs.ndim not in (2, 3):
-            raise ValueError(f"references must have shape (N, {shape[0]}, 2), got {refs.shape}")
-        if not np.all(np.isfinite(refs)):
-            raise ValueError(f"references of shape {refs.shape} contain NaN or inf")
-        if refs.ndim == 2:
-            refs = refs[None]
-        clipped_refs = np.clip(refs, self.action_space.low, self.action_space.high)
-        clipped = np.any(clipped_refs != refs, axis=(-2, -1))
+        clipped_refs, clipped = self._validate_references(references)
+        if clipped_refs.ndim == 2:
+            clipped_refs, clipped = clipped_refs[None], clipped[None]
         executed = self.controller.execute(clipped_refs, start=self.start, goal=self.goal)
         n_down = discs_hit(executed, np.vstack(self.gates), self.radius).sum(axis=-1)
         crossings = np.stack(
