@@ -100,3 +100,16 @@ def test_a_cmaes_run_never_imports_torch(tmp_path: Path) -> None:
         "assert 'torch' not in sys.modules"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_prefetch_imports_the_algorithm_module_in_the_background() -> None:
+    code = (
+        "import sys; from rcnmp_opt.algorithms import get_algorithm, prefetch_algorithm; "
+        "assert 'rcnmp_opt.baselines.cmaes' not in sys.modules; "
+        "t = prefetch_algorithm('CMAES'); assert t is not None; t.join(60); "
+        "assert 'rcnmp_opt.baselines.cmaes' in sys.modules; "
+        "assert prefetch_algorithm('cmaes') is None; "  # imported already
+        "assert prefetch_algorithm('no-such-algorithm') is None; "
+        "assert get_algorithm('cmaes').__name__ == 'CMAES'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

@@ -13,8 +13,11 @@ stable-baselines3.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
+import sys
+import threading
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -31,6 +34,7 @@ __all__ = [
     "make_optimizer",
     "parse_setting",
     "parse_settings",
+    "prefetch_algorithm",
     "setting_names",
 ]
 
@@ -67,6 +71,24 @@ def get_algorithm(name: str) -> type[BaseOptimizer]:
     if not (isinstance(cls, type) and issubclass(cls, BaseOptimizer)):
         raise TypeError(f"{ALGORITHMS[key]} is not a BaseOptimizer subclass")
     return cls
+
+
+def prefetch_algorithm(name: str) -> threading.Thread | None:
+    """Import the module of algorithm ``name`` in a background thread, so that a caller who
+    is about to wait (for worker processes to start) need not pay for the import afterwards.
+    A later :func:`get_algorithm` waits for the import to finish (Python's per-module import
+    lock) and raises what it raised. None for an unknown name or one imported already."""
+    module = ALGORITHMS.get(str(name).strip().lower(), "").partition(":")[0]
+    if not module or module in sys.modules:
+        return None
+
+    def load() -> None:
+        with contextlib.suppress(BaseException):  # get_algorithm imports again and raises
+            importlib.import_module(module)
+
+    thread = threading.Thread(target=load, name=f"import {module}", daemon=True)
+    thread.start()
+    return thread
 
 
 def setting_names(name: str) -> list[str]:

@@ -516,6 +516,10 @@ def optimize(
                 lock = rundir.lock_run(out_dir)
             prior = _prior_run(out_dir, resume, int(budget))
         if parallel and isinstance(env, str):  # workers start now, while this process works
+            if isinstance(optimizer, str) and remote is None:  # import it while they start
+                from rcnmp_opt.algorithms import prefetch_algorithm
+
+                prefetch_algorithm(optimizer)
             early = EnvSpec(_run_key(), env, dict(env_kwargs or {}))
             evaluator = Evaluator(
                 None, early, executor, n_workers, remote, owns_remote, rollout_timeout=timeout
