@@ -259,7 +259,22 @@ def tune(family: str, methods: Sequence[str], args: argparse.Namespace, command:
             sweep.append({"relative": rel, "settings": settings, "score": score})
         best = max(sweep, key=lambda r: (r["score"], not r["settings"]))  # defaults on a tie
         chosen[method] = {"settings": best["settings"], "sweep": sweep}
-    write_tuned(Path(args.tuned) / f"{family}.toml", family, f, chosen, command)
+    path = Path(args.tuned) / f"{family}.toml"
+    write_tuned(path, family, f, {**kept_methods(path, f, chosen), **chosen}, command)
+
+
+def kept_methods(path: Path, f: Family, chosen: Mapping[str, Any]) -> dict[str, Any]:
+    """The sections of other methods in an existing ``tuned/<family>.toml`` of the same
+    environment, budget and tuning split: a call tuning some methods keeps the others'."""
+    import tomllib
+
+    if not path.is_file():
+        return {}
+    data = tomllib.loads(path.read_text())
+    here = (f.env, f.budget, list(f.tune))
+    if (data.get("env"), data.get("budget"), data.get("tune")) != here:
+        return {}
+    return {k: v for k, v in data.items() if isinstance(v, dict) and k not in chosen}
 
 
 def evaluate(family: str, methods: Sequence[str], args: argparse.Namespace) -> list[dict[str, Any]]:

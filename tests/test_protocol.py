@@ -53,3 +53,18 @@ def test_committed_tuned_settings_came_from_the_tuning_split(protocol) -> None: 
         for method, entry in data.items():
             if isinstance(entry, dict):
                 assert entry["settings"] in [row["settings"] for row in entry["sweep"]], method
+
+
+def test_tuning_some_methods_keeps_the_others_of_the_same_split(protocol, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    f = protocol.FAMILIES["bottle_passing"]
+    path = tmp_path / "bottle_passing.toml"
+    row = {"relative": {"sigma0": ("rel", 0.1)}, "settings": {"sigma0": 0.07}, "score": -0.2}
+    cma = {"cmaes": {"settings": {"sigma0": 0.07}, "sweep": [row]}}
+    protocol.write_tuned(path, "bottle_passing", f, cma, "cmd")
+    bo = {"bo": {"settings": {}, "sweep": [{"relative": {}, "settings": {}, "score": -0.3}]}}
+    kept = protocol.kept_methods(path, f, bo)
+    assert list(kept) == ["cmaes"]
+    protocol.write_tuned(path, "bottle_passing", f, {**kept, **bo}, "cmd")
+    assert protocol.read_tuned(path) == {"cmaes": {"sigma0": 0.07}, "bo": {}}
+    other = protocol.Family(f.env, f.budget, f.tune[:1], f.test, f.kwargs)  # another split
+    assert protocol.kept_methods(path, other, bo) == {}
