@@ -347,6 +347,24 @@ def markdown(tables: dict[str, list[dict[str, Any]]], command: str, wall: float)
         "rollouts to the first success over those; best reward at the budget, mean ± s.e. over "
         "the instances; optimizer share: the run's time in ask and tell.",
     ]
+    lines += [
+        "",
+        "## Headline: tuned against tuned",
+        "",
+        "Each cell: best reward at the budget, mean ± s.e. over the test instances (the best of "
+        "the row in bold) · runs with a success · median rollouts to the first success. "
+        "RC-NMP+ vs CMA-ES: level when the means differ by at most the larger standard error.",
+        "",
+        *headline(tables, "tuned"),
+        "",
+        "## Headline: defaults against defaults",
+        "",
+        *headline(tables, "default"),
+        "",
+        "## RC-NMP+ with its defaults against CMA-ES",
+        "",
+        *promise(tables),
+    ]
     for family, rows in tables.items():
         f = FAMILIES[family]
         lines += [
@@ -366,6 +384,69 @@ def markdown(tables: dict[str, list[dict[str, Any]]], command: str, wall: float)
                 f"| {t['optimizer_share']:.0%} |"
             )
     return "\n".join(lines) + "\n"
+
+
+def _verdict(a: Mapping[str, Any], b: Mapping[str, Any]) -> str:
+    """``a`` against ``b`` on the mean best reward: level when the difference is within the
+    larger of their standard errors, else ahead or behind."""
+    diff = a["best_reward_mean"] - b["best_reward_mean"]
+    noise = max(a["best_reward_se"], b["best_reward_se"], 0.0)
+    return "level" if abs(diff) <= noise else ("ahead" if diff > 0 else "behind")
+
+
+def _cell(t: Mapping[str, Any], bold: bool) -> str:
+    mean = f"**{t['best_reward_mean']:.4g}**" if bold else f"{t['best_reward_mean']:.4g}"
+    se = "" if math.isnan(t["best_reward_se"]) else f" ± {t['best_reward_se']:.2g}"
+    med = "—" if t["median_first_success"] is None else f"{t['median_first_success']:g}"
+    return f"{mean}{se} · {t['successes']}/{t['runs']} · {med}"
+
+
+def headline(tables: Mapping[str, list[dict[str, Any]]], kind: str) -> list[str]:
+    """One row per family, one column per method (settings ``kind``): mean best reward ± s.e.
+    (the best in bold) · successes · median rollouts to the first success; and RC-NMP+'s
+    standing against CMA-ES of the same kind."""
+    methods = [m for m in LABELS if any(t["method"] == m for rows in tables.values() for t in rows)]
+    lines = [
+        "| family (budget) | " + " | ".join(LABELS[m] for m in methods) + " | RC-NMP+ vs CMA-ES |",
+        "|---" * (len(methods) + 2) + "|",
+    ]
+    for family, rows in tables.items():
+        by = {t["method"]: t for t in rows if t["settings"] == kind}
+        best = max(t["best_reward_mean"] for t in by.values())
+        cells = [
+            _cell(by[m], by[m]["best_reward_mean"] == best) if m in by else "" for m in methods
+        ]
+        vs = _verdict(by["rcnmp"], by["cmaes"]) if {"rcnmp", "cmaes"} <= set(by) else ""
+        lines.append(
+            f"| {family} ({FAMILIES[family].budget}) | " + " | ".join(cells) + f" | {vs} |"
+        )
+    return lines
+
+
+def promise(tables: Mapping[str, list[dict[str, Any]]]) -> list[str]:
+    """RC-NMP+ with its defaults against CMA-ES tuned and with its defaults, per family."""
+    lines = [
+        "| family | successes (RC-NMP+ / CMA-ES tuned) | median first success | best reward: vs "
+        "CMA-ES tuned | vs CMA-ES defaults | RC-NMP+ s per run, optimizer share |",
+        "|---|---|---|---|---|---|",
+    ]
+    for family, rows in tables.items():
+        by = {(t["method"], t["settings"]): t for t in rows}
+        r, c, d = (
+            by.get(("rcnmp", "default")),
+            by.get(("cmaes", "tuned")),
+            by.get(("cmaes", "default")),
+        )
+        if r is None or c is None or d is None:
+            continue
+        med = [x["median_first_success"] for x in (r, c)]
+        lines.append(
+            f"| {family} | {r['successes']}/{r['runs']} / {c['successes']}/{c['runs']} "
+            f"| {' / '.join('—' if m is None else f'{m:g}' for m in med)} "
+            f"| {_verdict(r, c)} | {_verdict(r, d)} "
+            f"| {r['seconds_per_run']:.1f} s, {r['optimizer_share']:.0%} |"
+        )
+    return lines
 
 
 def plot(family: str, rows: list[dict[str, Any]], path: Path) -> None:

@@ -68,3 +68,30 @@ def test_tuning_some_methods_keeps_the_others_of_the_same_split(protocol, tmp_pa
     assert protocol.read_tuned(path) == {"cmaes": {"sigma0": 0.07}, "bo": {}}
     other = protocol.Family(f.env, f.budget, f.tune[:1], f.test, f.kwargs)  # another split
     assert protocol.kept_methods(path, other, bo) == {}
+
+
+def _row(method: str, kind: str, mean: float, se: float, successes: int = 3) -> dict:  # type: ignore[type-arg]
+    return {
+        "family": "bottle_passing", "method": method, "settings": kind, "runs": 3,
+        "successes": successes, "median_first_success": 20 if successes else None,
+        "best_reward_mean": mean, "best_reward_se": se, "seconds_per_run": 8.0,
+        "optimizer_share": 0.9,
+    }  # fmt: skip
+
+
+def test_headline_marks_the_best_and_calls_differences_within_the_noise_level(protocol) -> None:  # type: ignore[no-untyped-def]
+    rows = [
+        _row("rcnmp", "default", -0.30, 0.01),
+        _row("rcnmp", "tuned", -0.20, 0.02),
+        _row("cmaes", "default", -0.50, 0.05, successes=0),
+        _row("cmaes", "tuned", -0.21, 0.01),
+    ]
+    tuned = protocol.headline({"bottle_passing": rows}, "tuned")
+    assert tuned[0].startswith("| family (budget) | RC-NMP+ | CMA-ES |")
+    assert tuned[2] == (
+        "| bottle_passing (400) | **-0.2** ± 0.02 · 3/3 · 20 | -0.21 ± 0.01 · 3/3 · 20 | level |"
+    )
+    default = protocol.headline({"bottle_passing": rows}, "default")
+    assert default[2].endswith("| -0.5 ± 0.05 · 0/3 · — | ahead |")
+    promise = protocol.promise({"bottle_passing": rows})
+    assert promise[2] == "| bottle_passing | 3/3 / 3/3 | 20 / 20 | behind | ahead | 8.0 s, 90% |"
