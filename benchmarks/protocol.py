@@ -336,12 +336,16 @@ def table(family: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def markdown(tables: dict[str, list[dict[str, Any]]], command: str, wall: float) -> str:
+def markdown(
+    tables: dict[str, list[dict[str, Any]]], command: str, wall: float, run_time: float
+) -> str:
     lines = [
         "# The benchmark protocol: test split, defaults and tuned settings",
         "",
         f"Command: `{command}`  ",
-        f"{machine_line()}; wall time {wall / 60:.1f} min. Each method's settings were chosen on "
+        f"{machine_line()}; this call {wall / 60:.1f} min (runs finished by earlier calls are "
+        f"reused, not timed again); the test-split runs took {run_time / 60:.1f} min of run time "
+        "in all. Each method's settings were chosen on "
         "a tuning split of other task instances (`benchmarks/tuned/<family>.toml`); these runs "
         "are on the test split only. Successes: runs with a success within the budget; median "
         "rollouts to the first success over those; best reward at the budget, mean ± s.e. over "
@@ -502,7 +506,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_csv([row for rows in tables.values() for row in rows], out / "summary.csv")
-    text = markdown(tables, command, wall)
+    runs = {r["out"]: r["seconds"] for rows in results.values() for r in rows}  # each run once
+    text = markdown(tables, command, wall, sum(runs.values()))
     (out / "summary.md").write_text(text)
     for name, rows in results.items():
         plot(name, rows, out / f"{name}.png")
