@@ -476,7 +476,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--families", default=",".join(FAMILIES), help="families (default all)")
     p.add_argument("--methods", default=",".join(SPACES), help="methods (default all)")
-    p.add_argument("--configs", type=int, default=6, help="configurations besides the defaults")
+    p.add_argument("--configs", type=int, default=4, help="configurations besides the defaults")
     p.add_argument("--tune-instances", type=int, help="use only the first N tuning instances")
     p.add_argument("--test-instances", type=int, help="use only the first N test instances")
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel")
