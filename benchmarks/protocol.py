@@ -399,7 +399,7 @@ def _verdict(a: Mapping[str, Any], b: Mapping[str, Any]) -> str:
 
 
 def _cell(t: Mapping[str, Any], bold: bool) -> str:
-    mean = f"**{t['best_reward_mean']:.4g}**" if bold else f"{t['best_reward_mean']:.4g}"
+    mean = f"**{t['best_reward_mean']:.3g}**" if bold else f"{t['best_reward_mean']:.3g}"
     se = "" if math.isnan(t["best_reward_se"]) else f" ± {t['best_reward_se']:.2g}"
     med = "—" if t["median_first_success"] is None else f"{t['median_first_success']:g}"
     return f"{mean}{se} · {t['successes']}/{t['runs']} · {med}"
