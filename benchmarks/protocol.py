@@ -74,16 +74,19 @@ def _via(seed: int) -> dict[str, Any]:
 
 
 TEST = tuple(range(10))
+UNSEEN = tuple(range(1000, 1010))
+"""The test split of the paper's tasks: RC-NMP+'s defaults were developed on their seeds 0-49."""
 FAMILIES: dict[str, Family] = {
-    "bottle_passing": Family("rcnmp/BottlePassing2D-v0", 400, (100, 101, 102), TEST),
-    "via_points": Family("rcnmp/ViaPoints-v0", 300, (100, 101, 102, 103), TEST, _via),
-    "bottle_ur10": Family("rcnmp/BottlePassingUR10-v0", 400, (100, 101), TEST),
+    "bottle_passing": Family("rcnmp/BottlePassing2D-v0", 400, (100, 101, 102), UNSEEN),
+    "via_points": Family("rcnmp/ViaPoints-v0", 300, (100, 101, 102, 103), UNSEEN, _via),
+    "bottle_ur10": Family("rcnmp/BottlePassingUR10-v0", 400, (100, 101), UNSEEN),
     "bottle_slalom": Family("rcnmp/BottleSlalom2D-v0", 400, (100, 101, 102), TEST),
     "arm_via_points": Family("rcnmp/ArmViaPoints-v0", 400, (100, 101, 102), TEST),
     "open_loop_pusher": Family("rcnmp/OpenLoopPusher-v0", 400, (100, 101, 102), TEST),
     "open_loop_pointmaze": Family("rcnmp/OpenLoopPointMaze-v0", 400, (100, 101, 102), TEST),
 }
-"""Family name -> its environment, budget and splits (seeds 100 and up tune, 0-9 test)."""
+"""Family name -> its environment, budget and splits (seeds 100 and up tune; 0-9 test, and
+1000-1009 on the paper's tasks)."""
 
 Rel = tuple[str, float]
 SIGMA = [("rel", x) for x in (0.02, 0.05, 0.1, 0.2, 0.4)]
