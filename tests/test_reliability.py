@@ -398,6 +398,38 @@ def test_workers_die_with_their_parent(tmp_path: Path, sig: int) -> None:
             os.kill(pid, signal.SIGKILL)
 
 
+_SWEEP = textwrap.dedent(
+    """
+    from rcnmp_opt.running.sweep import Job, run_sweep
+    if __name__ == "__main__":
+        jobs = [Job("rcnmp/BottlePassing2D-v0", "cmaes", s, 10**7, {out!r} + f"/seed{{s}}",
+                    settings={{"population_size": 4}}) for s in range(2)]
+        run_sweep(jobs, parallel=2)
+    """
+)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_sweep_workers_die_with_a_sweep_killed_without_clean_up(tmp_path: Path, sig: int) -> None:
+    # The workers' parent is the forkserver, which outlived such a sweep: they kept their runs
+    # going, and their run folders locked, with nobody to report to.
+    script = tmp_path / "sweep.py"
+    script.write_text(_SWEEP.format(out=str(tmp_path / "runs")))
+    proc = subprocess.Popen([sys.executable, str(script)], start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not all((tmp_path / "runs" / f"seed{s}" / "history.jsonl").exists() for s in (0, 1)):
+            assert proc.poll() is None and time.monotonic() < deadline, "the jobs never started"
+            time.sleep(0.1)
+        os.kill(proc.pid, sig)
+        proc.wait(timeout=10)
+        assert _wait_gone(proc.pid) == []
+    finally:
+        for pid in _session(proc.pid):
+            os.kill(pid, signal.SIGKILL)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("target", ["group", "parent"])
 def test_sigint_with_workers_stops_promptly_with_one_message(tmp_path: Path, target: str) -> None:

@@ -282,11 +282,15 @@ def _set_threads(threads: int | None) -> None:
         torch.set_num_threads(threads)
 
 
-def _init_worker(threads: int | None) -> None:
-    """A sweep pool's worker: dies with the sweep (a killed sweep leaves no job running)."""
-    from rcnmp_opt.running.evaluation import die_with_parent
+def _init_worker(threads: int | None, lifeline: Any) -> None:
+    """A sweep pool's worker: dies with the sweep (a killed sweep leaves no job running and no
+    run folder locked). Its parent is the forkserver, which outlives a sweep killed without
+    clean-up, so the worker also exits when ``lifeline``, a pipe only the sweep holds open for
+    writing, reaches its end."""
+    from rcnmp_opt.running.evaluation import _watch, die_with_parent
 
     die_with_parent()
+    _watch(lifeline)
     _set_threads(threads)
 
 
@@ -393,12 +397,14 @@ def _sweep_in_pool(
 
     todo = list(range(len(jobs)))
     tries = dict.fromkeys(todo, 0)
+    ctx = process_context()
     while todo:
+        lifeline, alive = ctx.Pipe(duplex=False)  # the workers read, only this process writes
         pool = ProcessPoolExecutor(
             min(parallel, len(todo)),
-            mp_context=process_context(),
+            mp_context=ctx,
             initializer=_init_worker,
-            initargs=(threads,),
+            initargs=(threads, lifeline),
         )
         broken: list[int] = []
         try:
@@ -416,6 +422,8 @@ def _sweep_in_pool(
                         broken.append(k)
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+            lifeline.close()
+            alive.close()
         todo = []
         for k in sorted(broken):
             tries[k] += 1
