@@ -306,6 +306,7 @@ def evaluate(family: str, methods: Sequence[str], args: argparse.Namespace) -> l
                 run = load_run(job.out, population=False)
                 row = {**by_out[job.out], "key": f"{method}|{kind}", "out": job.out}
                 row["optimizer_time"] = float(run.history[-1].get("optimizer_time") or 0.0)
+                row["generations"] = len(run.history)
                 rows.append(row)
     return rows
 
@@ -322,6 +323,9 @@ def table(family: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         firsts = [r["first_success"] for r in sel if r["first_success"] is not None]
         wall = float(np.mean([r["seconds"] for r in sel]))
         opt = float(np.mean([r["optimizer_time"] for r in sel]))
+        per_generation = float(
+            np.mean([r["optimizer_time"] / max(r["generations"], 1) for r in sel])
+        )
         out.append(
             {
                 "family": family,
@@ -334,6 +338,7 @@ def table(family: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "best_reward_se": standard_error(best),
                 "seconds_per_run": wall,
                 "optimizer_share": opt / wall if wall > 0 else math.nan,
+                "optimizer_s_per_generation": per_generation,
             }
         )
     return out
@@ -379,8 +384,9 @@ def markdown(
             f"## {family}: `{f.env}`, {f.budget} rollouts, {len(f.test)} test instances",
             "",
             "| method | settings | successes | median rollouts to first success "
-            "| best reward (mean ± s.e.) | s per run | optimizer share |",
-            "|---|---|---:|---:|---:|---:|---:|",
+            "| best reward (mean ± s.e.) | s per run | optimizer share "
+            "| optimizer s per generation |",
+            "|---|---|---:|---:|---:|---:|---:|---:|",
         ]
         for t in rows:
             med = "—" if t["median_first_success"] is None else f"{t['median_first_success']:g}"
@@ -388,7 +394,7 @@ def markdown(
             lines.append(
                 f"| {LABELS[t['method']]} | {t['settings']} | {t['successes']}/{t['runs']} "
                 f"| {med} | {t['best_reward_mean']:.4g}{se} | {t['seconds_per_run']:.1f} "
-                f"| {t['optimizer_share']:.0%} |"
+                f"| {t['optimizer_share']:.0%} | {t['optimizer_s_per_generation']:.3g} |"
             )
     return "\n".join(lines) + "\n"
 
@@ -434,7 +440,7 @@ def promise(tables: Mapping[str, list[dict[str, Any]]]) -> list[str]:
     """RC-NMP+ with its defaults against CMA-ES tuned and with its defaults, per family."""
     lines = [
         "| family | successes (RC-NMP+ / CMA-ES tuned) | median first success | best reward: vs "
-        "CMA-ES tuned | vs CMA-ES defaults | RC-NMP+ s per run, optimizer share |",
+        "CMA-ES tuned | vs CMA-ES defaults | RC-NMP+ s per run, optimizer share, per generation |",
         "|---|---|---|---|---|---|",
     ]
     for family, rows in tables.items():
@@ -451,7 +457,8 @@ def promise(tables: Mapping[str, list[dict[str, Any]]]) -> list[str]:
             f"| {family} | {r['successes']}/{r['runs']} / {c['successes']}/{c['runs']} "
             f"| {' / '.join('—' if m is None else f'{m:g}' for m in med)} "
             f"| {_verdict(r, c)} | {_verdict(r, d)} "
-            f"| {r['seconds_per_run']:.1f} s, {r['optimizer_share']:.0%} |"
+            f"| {r['seconds_per_run']:.1f} s, {r['optimizer_share']:.0%}, "
+            f"{r['optimizer_s_per_generation']:.2f} s |"
         )
     return lines
 

@@ -75,7 +75,7 @@ def _row(method: str, kind: str, mean: float, se: float, successes: int = 3) -> 
         "family": "bottle_passing", "method": method, "settings": kind, "runs": 3,
         "successes": successes, "median_first_success": 20 if successes else None,
         "best_reward_mean": mean, "best_reward_se": se, "seconds_per_run": 8.0,
-        "optimizer_share": 0.9,
+        "optimizer_share": 0.9, "optimizer_s_per_generation": 0.8,
     }  # fmt: skip
 
 
@@ -94,4 +94,6 @@ def test_headline_marks_the_best_and_calls_differences_within_the_noise_level(pr
     default = protocol.headline({"bottle_passing": rows}, "default")
     assert default[2].endswith("| -0.5 ± 0.05 · 0/3 · — | ahead |")
     promise = protocol.promise({"bottle_passing": rows})
-    assert promise[2] == "| bottle_passing | 3/3 / 3/3 | 20 / 20 | behind | ahead | 8.0 s, 90% |"
+    assert promise[2] == (
+        "| bottle_passing | 3/3 / 3/3 | 20 / 20 | behind | ahead | 8.0 s, 90%, 0.80 s |"
+    )
