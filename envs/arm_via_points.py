@@ -160,18 +160,9 @@ class ArmViaPointsEnv(EpisodicTrajectoryEnv):
             rewards, shape (N,), and a dict of arrays with the ``step`` info keys, each with
             leading dimension N.
         """
-        refs = np.asarray(references, dtype=np.float64)
-        shape = self.action_space.shape
-        if refs.shape[-2:] != shape or refs.ndim not in (2, 3):
-            raise ValueError(
-                f"references must have shape (N, {shape[0]}, {shape[1]}), got {refs.shape}"
-            )
-        if not np.all(np.isfinite(refs)):
-            raise ValueError(f"references of shape {refs.shape} contain NaN or inf")
-        if refs.ndim == 2:
-            refs = refs[None]
-        q = np.clip(refs, self.action_space.low, self.action_space.high)
-        clipped = np.any(q != refs, axis=(-2, -1))
+        q, clipped = self._validate_references(references)
+        if q.ndim == 2:
+            q, clipped = q[None], clipped[None]
         hand = forward_kinematics(q, self.link_lengths)  # (N, T, 2)
         errors = np.linalg.norm(hand[:, self.time_indices] - self._targets, axis=-1)
         smoothness = np.square(np.diff(q, n=2, axis=-2)).sum(axis=(-2, -1))

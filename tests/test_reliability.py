@@ -385,17 +385,26 @@ def _wait_gone(sid: int, timeout: float = 10.0) -> list[int]:
     return _session(sid)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
-def test_workers_die_with_their_parent(tmp_path: Path, sig: int) -> None:
-    proc = _start_hung_run(tmp_path)
+def _reap(proc: subprocess.Popen[bytes]) -> None:
+    """SIGKILL whatever is left of the session ``proc`` leads."""
+    for pid in _session(proc.pid):
+        os.kill(pid, signal.SIGKILL)
+
+
+def _assert_dies_with_its_session(proc: subprocess.Popen[bytes], sig: int) -> None:
+    """Send ``sig`` to ``proc``: it and every process of its session are gone within 10 s."""
     try:
         os.kill(proc.pid, sig)
         proc.wait(timeout=10)
         assert _wait_gone(proc.pid) == []
     finally:
-        for pid in _session(proc.pid):
-            os.kill(pid, signal.SIGKILL)
+        _reap(proc)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_workers_die_with_their_parent(tmp_path: Path, sig: int) -> None:
+    _assert_dies_with_its_session(_start_hung_run(tmp_path), sig)
 
 
 _SWEEP = textwrap.dedent(
@@ -422,12 +431,10 @@ def test_sweep_workers_die_with_a_sweep_killed_without_clean_up(tmp_path: Path, 
         while not all((tmp_path / "runs" / f"seed{s}" / "history.jsonl").exists() for s in (0, 1)):
             assert proc.poll() is None and time.monotonic() < deadline, "the jobs never started"
             time.sleep(0.1)
-        os.kill(proc.pid, sig)
-        proc.wait(timeout=10)
-        assert _wait_gone(proc.pid) == []
-    finally:
-        for pid in _session(proc.pid):
-            os.kill(pid, signal.SIGKILL)
+    except BaseException:
+        _reap(proc)
+        raise
+    _assert_dies_with_its_session(proc, sig)
 
 
 @pytest.mark.slow
@@ -446,8 +453,7 @@ def test_sigint_with_workers_stops_promptly_with_one_message(tmp_path: Path, tar
         assert err.decode().strip() == "interrupted", err.decode()
         assert _wait_gone(proc.pid) == []
     finally:
-        for pid in _session(proc.pid):
-            os.kill(pid, signal.SIGKILL)
+        _reap(proc)
 
 
 def test_sigterm_can_be_handled_like_sigint() -> None:
@@ -511,8 +517,7 @@ def test_a_local_ray_dies_with_its_sigkilled_driver(tmp_path: Path) -> None:
         proc.wait(timeout=10)
         assert _wait_gone(proc.pid, timeout=30) == []  # Ray's agents included
     finally:
-        for pid in _session(proc.pid):
-            os.kill(pid, signal.SIGKILL)
+        _reap(proc)
 
 
 @pytest.mark.slow
