@@ -3,7 +3,8 @@
 0. The whole command a user types, ``rcnmp-opt run --env rcnmp/BottlePassingUR10-v0 --algo
    cmaes --budget 400 --seed 0 --workers W`` (start-up, imports and worker start included),
    for ``--workers 1`` and ``--workers 2`` (and ``--backend ray --workers 2`` with the ray
-   extra), run alternately ``--command-repeats`` times in one call: each wall time, the
+   extra), run alternately ``--command-repeats`` times in one call, each on an idle machine
+   (the leftovers of the one before, such as Ray's shutdown, waited for): each wall time, the
    medians and their ratio (target: 2 workers at least 1.5x faster), and a check that every
    history is identical (``wall_time`` aside).
 1. ``rcnmp/BottlePassingUR10-v0``, 80 rollouts (2 generations of 40 CMA-ES candidates): the wall
@@ -63,6 +64,32 @@ def _load() -> str:
     except OSError:
         return "load average unavailable"
     return f"load average {one:.2f} (1 min), {five:.2f} (5 min) on {os.cpu_count()} CPUs"
+
+
+def _cpu_busy(window: float = 0.5) -> float:
+    """The fraction of the machine's CPU time spent busy over ``window`` seconds (/proc/stat)."""
+
+    def sample() -> tuple[int, int]:
+        with open("/proc/stat") as f:
+            fields = [int(x) for x in f.readline().split()[1:]]
+        idle = fields[3] + fields[4]  # idle + iowait
+        return sum(fields), idle
+
+    total0, idle0 = sample()
+    time.sleep(window)
+    total1, idle1 = sample()
+    return 1.0 - (idle1 - idle0) / max(total1 - total0, 1)
+
+
+def _wait_idle(limit: float = 30.0, busy: float = 0.1) -> None:
+    """Wait (at most ``limit`` s) until the machine is idle: a command's processes that outlive
+    it (Ray's raylet and workers shut down after the driver exits) must not slow the next one."""
+    if not os.path.exists("/proc/stat"):
+        time.sleep(2.0)
+        return
+    deadline = time.monotonic() + limit
+    while time.monotonic() < deadline and _cpu_busy() > busy:
+        pass
 
 
 def _generations(budget: int) -> list[list[Candidate]]:
@@ -237,6 +264,7 @@ def bench_command(repeats: int, use_ray: bool) -> None:
         for k in range(repeats):
             for i, (name, extra) in enumerate(variants.items()):
                 out = scratch / f"repeat{k}-variant{i}"  # a fresh folder for every command
+                _wait_idle()
                 start = time.perf_counter()
                 subprocess.run([*base, *extra, "--out", str(out)], check=True)
                 times[name].append(time.perf_counter() - start)
@@ -255,6 +283,10 @@ def bench_command(repeats: int, use_ray: bool) -> None:
               f"{statistics.median(ts):5.2f} s")  # fmt: skip
     w1, w2 = statistics.median(times["--workers 1"]), statistics.median(times["--workers 2"])
     print(f"    --workers 2 vs --workers 1: {w1 / w2:.2f}x faster (target >= 1.5x)")
+    fast1, fast2 = min(times["--workers 1"]), min(times["--workers 2"])
+    print(  # the fastest of each: the least disturbed by other load on a shared machine
+        f"    fastest of each: {fast1:.2f} s / {fast2:.2f} s = {fast1 / fast2:.2f}x"
+    )
     if use_ray:
         ray_t = statistics.median(times["--backend ray --workers 2"])
         print(f"    Ray (2 actors) vs --workers 1: {w1 / ray_t:.2f}x")

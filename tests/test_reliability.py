@@ -308,6 +308,43 @@ def test_a_rollout_past_the_timeout_is_failed_and_its_worker_replaced(workers: i
     assert res.history[1]["failed_ids"] == [14] and np.isfinite(res.best_reward)
 
 
+def test_a_pool_started_in_the_background_starts_its_workers_off_the_callers_thread(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import threading
+
+    from rcnmp_opt.running import evaluation
+
+    made: list[str] = []
+
+    class Recorder:
+        def __init__(self, *args: Any) -> None:
+            made.append(threading.current_thread().name)
+
+    monkeypatch.setattr(evaluation, "_Worker", Recorder)
+    spec = evaluation.EnvSpec("key", ENV, {})
+    pool = evaluation.RolloutPool(spec, 2)
+    pool.start(background=True)
+    pool.start(background=True)  # one starter thread, not two
+    pool._join_starter()
+    assert made == ["rcnmp-pool-start"] * 2
+    pool._workers = []  # the recorders are not processes
+    pool.close()
+
+    def broken(*args: Any) -> None:
+        raise OSError("no more processes")
+
+    monkeypatch.setattr(evaluation, "_Worker", broken)
+    pool = evaluation.RolloutPool(spec, 2)
+    pool.start(background=True)
+    with pytest.raises(evaluation.EvaluationError, match="could not be started: no more processes"):
+        pool.evaluate([0], [np.zeros((4, 2))], [0])
+    pool.close()
+    failing = evaluation.RolloutPool(spec, 2)
+    failing.start(background=True)
+    failing.close()  # closing a pool whose start failed raises nothing
+
+
 def test_rollout_timeout_is_checked() -> None:
     for bad in (0, -1.0, float("nan"), "1"):
         with pytest.raises(ValueError, match="rollout_timeout"):

@@ -114,3 +114,22 @@ def test_a_job_can_stop_at_its_first_success_and_name_a_preset(tmp_path: Path) -
     run_sweep([paper])
     config = json.loads((tmp_path / "p" / "config.json").read_text())
     assert config["preset"] == "paper" and config["settings"]["population"]["latents"] == "prior"
+
+
+def test_a_setting_added_since_a_run_was_made_counts_as_the_same_at_its_default() -> None:
+    from rcnmp_opt.running.sweep import resolved_settings, same_settings
+
+    job = Job(ENV, "rcnmp", 0, 40, "unused")
+    now = resolved_settings(job)
+    old = json.loads(json.dumps(now))
+    del old["units"], old["mutation"]["sigma_max"]  # fields the config gained later
+    assert same_settings(old, job)
+    assert not same_settings({**old, "gone": 1}, job)  # a setting the config no longer has
+    assert not same_settings({**old, "elite_count": 6}, job)
+    assert not same_settings({**old, "mutation": {**old["mutation"], "sigma": 0.2}}, job)
+    assert not same_settings(None, job)
+    # the job sets the added field away from its default: the old run is stale
+    scaled = Job(ENV, "rcnmp", 0, 40, "unused", settings={"units": "action_range"})
+    assert not same_settings(old, scaled)
+    mutated = Job(ENV, "rcnmp", 0, 40, "unused", settings={"mutation_max": 0.5})
+    assert not same_settings(old, mutated)

@@ -373,19 +373,53 @@ class RolloutPool:
         self._ctx = process_context(_entry_module(spec))
         self._lifeline_r, self._lifeline_w = self._ctx.Pipe(duplex=False)
         self._workers: list[_Worker] = []
+        self._starter: threading.Thread | None = None
+        self._start_error: BaseException | None = None
         self._closed = False
         _POOLS.add(self)
 
-    def start(self) -> None:
-        """Start the workers now (they build their environments in the background)."""
+    def start(self, *, background: bool = False) -> None:
+        """Start the workers now (they build their environments in the background).
+
+        Args:
+            background: return at once and start them from a thread: the first start of a
+                forkserver imports the preloaded modules before it forks, which the caller
+                then spends on its own work instead of waiting (``evaluate`` and ``close``
+                wait for the thread; an error starting them is raised by ``evaluate``).
+        """
+        if background:
+            if self._starter is None and len(self._workers) < self.n_workers:
+                self._starter = threading.Thread(
+                    target=self._start_in_thread, name="rcnmp-pool-start", daemon=True
+                )
+                self._starter.start()
+            return
+        self._join_starter()
         while len(self._workers) < self.n_workers:
             self._workers.append(_Worker(self._ctx, self.spec, self._lifeline_r))
+
+    def _start_in_thread(self) -> None:
+        try:
+            while len(self._workers) < self.n_workers and not self._closed:
+                self._workers.append(_Worker(self._ctx, self.spec, self._lifeline_r))
+        except BaseException as exc:  # raised by the next evaluate, in the caller's thread
+            self._start_error = exc
+
+    def _join_starter(self) -> None:
+        starter, self._starter = self._starter, None
+        if starter is not None:
+            starter.join()
+        error, self._start_error = self._start_error, None
+        if error is not None:
+            raise EvaluationError(f"the rollout workers could not be started: {error}") from error
 
     def close(self) -> None:
         """Stop the workers: idle ones are asked to exit, busy ones killed (idempotent)."""
         if self._closed:
             return
         self._closed = True
+        with contextlib.suppress(EvaluationError):  # closing: an error starting them is moot
+            self._join_starter()
         workers, self._workers = self._workers, []
         for w in workers:
             if w.assigned or not w.ready:
@@ -562,7 +596,7 @@ class Evaluator:
         """Start an owned pool's workers now: they build their environments in the background
         while the caller does other work (the first generation then finds them ready)."""
         if self.pooled:
-            self._rollout_pool().start()
+            self._rollout_pool().start(background=True)
 
     def close(self) -> None:
         """Release the workers: a pool's busy workers are killed at once (idempotent)."""

@@ -15,8 +15,9 @@ What happens to a folder that already holds a run is the sweep's ``existing`` po
 - ``"refresh"``: reuse it when it was made by the same job (algorithm, preset, settings, env,
   seed, budget) and the same package code (a hash of the source that results depend on,
   :func:`code_version`; with ``check_code=False``, the same resolved settings instead,
-  :func:`resolved_settings`); resume it when that run is unfinished; delete and rerun it
-  otherwise.
+  :func:`same_settings`: a setting added to the config since the run was made counts as the
+  same when the job leaves it at its default); resume it when that run is unfinished; delete
+  and rerun it otherwise.
 
 Each run folder gets a ``job.json``: the job, the code version, and whether the run finished.
 
@@ -56,6 +57,7 @@ __all__ = [
     "resolved_settings",
     "run_job",
     "run_sweep",
+    "same_settings",
 ]
 
 Existing = Literal["refuse", "resume", "refresh"]
@@ -178,6 +180,40 @@ def resolved_settings(job: Job) -> dict[str, Any]:
         env.close()
 
 
+def same_settings(stored: Any, job: Job) -> bool:
+    """Whether a run's ``config.json`` settings are the ones ``job`` resolves to now.
+
+    A setting the stored ones lack was added to the config after the run was made; it matches
+    when the job leaves it at the config's default (a new field's default keeps the behaviour
+    the run had), so that an upgrade does not make every finished run stale."""
+    if not isinstance(stored, dict):
+        return False
+    resolved = resolved_settings(job)
+    if stored == resolved:
+        return True
+    from rcnmp_opt.algorithms import get_algorithm
+
+    config_class = get_algorithm(job.algo).config_class
+    defaults = rundir.jsonable(config_class().to_dict())
+
+    def match(old: dict[str, Any], new: dict[str, Any], default: Any) -> bool:
+        if set(old) - set(new):  # a setting the config no longer has
+            return False
+        for key, value in new.items():
+            base = default.get(key) if isinstance(default, dict) else None
+            if key not in old:
+                if value != base:
+                    return False
+            elif isinstance(value, dict) and isinstance(old[key], dict):
+                if not match(old[key], value, base):
+                    return False
+            elif old[key] != value:
+                return False
+        return True
+
+    return match(stored, resolved, defaults)
+
+
 # ---------------------------------------------------------------------------------- one job
 
 
@@ -237,7 +273,7 @@ def run_job(
                 same = meta is not None and meta.get("code") == code_version()
             elif same:  # the code may differ: then the resolved settings must not
                 config = json.loads((folder / rundir.CONFIG_FILE).read_text())
-                same = config.get("settings") == resolved_settings(job)
+                same = same_settings(config.get("settings"), job)
             if same and meta is not None and meta.get("finished"):
                 return _result(job, folder, reused=True)
             if existing == "refresh" and not same:
