@@ -24,6 +24,9 @@ resumed when killed: ``docs/benchmarks.md``). Writes ``summary.md``, ``summary.c
     .venv/bin/python benchmarks/paper_original_budget.py --seeds 4 --tasks 2 --jobs 2
     .venv/bin/python benchmarks/paper_original_budget.py --jobs 2 --variants lr-1e-4,all-targets \
         --variant-seeds 0 --variant-tasks 4
+    .venv/bin/python benchmarks/paper_original_budget.py --jobs 2 --reseed 1,2,5,8 --reseeds 2
+
+``--reseed`` runs two-point tasks again with the task fixed and other optimizer seeds.
 """
 
 from __future__ import annotations
@@ -77,8 +80,19 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "batch-128": {"batch_size": 128, "learning_rate": 1e-4 * 128**0.5},
     "all-targets": {"n_targets": 200},
     "keep-all-new": {"replay_keep_random": None},
+    "posterior-var-1": {"posterior_variance_add": 1.0},
+    "posterior-var-0": {"posterior_variance_add": 0.0},
+    "curve-distance": {"env": {"distance": "curve"}},
 }
-"""One-at-a-time changes to the original-budget preset (``--variants``), by name."""
+"""One-at-a-time changes to the original-budget preset (``--variants``), by name: settings, or
+under ``"env"`` the task's keyword arguments (``curve-distance``: the via-point reward read as
+the distance to the trajectory's graph, ``docs/environments.md``)."""
+
+
+def _variant(name: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """A variant's settings and environment keyword arguments."""
+    v = dict(VARIANTS[name])
+    return {k: x for k, x in v.items() if k != "env"}, dict(v.get("env", {}))
 
 
 def _jobs(
@@ -91,9 +105,13 @@ def _jobs(
         for s in range(args.seeds)
     ]
     for name in variants:
-        m = Method(f"original budget, {name}", "rcnmp", VARIANTS[name], preset="paper-original")
+        settings, env = _variant(name)
+        m = Method(f"original budget, {name}", "rcnmp", settings, preset="paper-original")
         ivc += [
-            (f"original+{name}", m.job(BOTTLE, s, BOTTLE_BUDGET, out / "ivc" / name / f"seed{s}"))
+            (
+                f"original+{name}",
+                m.job(BOTTLE, s, BOTTLE_BUDGET, out / "ivc" / name / f"seed{s}", env or None),
+            )
             for s in range(min(args.seeds, args.variant_seeds))
         ]
     ivb = [
@@ -106,17 +124,73 @@ def _jobs(
         for k in range(args.tasks)
     ]
     for name in variants:  # two points: where the paper reports "perfect trajectories"
+        settings, env = _variant(name)
         m = Method(
-            f"original budget, {name}", "rcnmp", VARIANTS[name], preset="via_points_paper-original"
+            f"original budget, {name}", "rcnmp", settings, preset="via_points_paper-original"
         )
         ivb += [
             (
                 f"original+{name}",
-                m.job(VIA, k, VIA_BUDGET, out / "ivb" / name / "n2" / f"task{k}", {"n_points": 2}),
+                m.job(
+                    VIA,
+                    k,
+                    VIA_BUDGET,
+                    out / "ivb" / name / "n2" / f"task{k}",
+                    {"n_points": 2, **env},
+                ),
             )
             for k in range(min(args.tasks, args.variant_tasks))
         ]
     return ivc, ivb
+
+
+def _reseeded(args: argparse.Namespace) -> list[tuple[str, Any]]:
+    """The original-budget preset on two-point tasks ``--reseed`` again, the task fixed (its
+    drawn via points) and the optimizer seeded ``k + 1000 j``, ``j = 1 .. --reseeds``: is a
+    stuck task stuck whatever the run's luck?"""
+    import gymnasium as gym
+
+    import rcnmp_opt  # noqa: F401  (registers the rcnmp/... ids)
+
+    out = Path(args.out) / "runs" / "ivb" / "original-reseeded" / "n2"
+    m = IVB["original"]
+    jobs = []
+    for k in (int(x) for x in args.reseed.split(",") if x):
+        env = gym.make(VIA, n_points=2)
+        points = env.reset(seed=k)[1]["via_points"].tolist()
+        env.close()
+        for j in range(1, args.reseeds + 1):
+            seed = k + 1000 * j
+            folder = out / f"task{k}" / f"seed{seed}"
+            jobs.append((f"reseeded{k}", m.job(VIA, seed, VIA_BUDGET, folder,
+                                               {"n_points": 2, "points": points})))  # fmt: skip
+    return jobs
+
+
+def reseed_lines(ivb: list[dict[str, Any]], again: list[dict[str, Any]]) -> list[str]:
+    """The markdown table of the reseeded runs beside each task's own run."""
+    if not again:
+        return []
+    lines = [
+        "",
+        "IV.B, the original budget on a two-point task again, the task fixed and the optimizer "
+        "seeded otherwise (`--reseed`): error per point after 300 rollouts.",
+        "",
+        "| task | its own run (seed k) | other seeds (k + 1000 j) | solved (at most 0.01) |",
+        "|---:|---:|---|---:|",
+    ]
+    for key in dict.fromkeys(r["key"] for r in again):
+        k = int(key.removeprefix("reseeded"))
+        own = [r for r in ivb if r["key"] == "original" and r["seed"] == k
+               and r["env_kwargs"]["n_points"] == 2]  # fmt: skip
+        errors = [-r["best_reward"] / 2 for r in again if r["key"] == key]
+        first = f"{-own[0]['best_reward'] / 2:.4f}" if own else "—"
+        solved = sum(e <= 0.01 for e in errors) + sum(-r["best_reward"] / 2 <= 0.01 for r in own)
+        lines.append(
+            f"| {k} | {first} | {', '.join(f'{e:.4f}' for e in errors)} | "
+            f"{solved}/{len(errors) + len(own)} |"
+        )
+    return lines
 
 
 def _describe(row: dict[str, Any]) -> str:
@@ -275,6 +349,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "--variant-tasks", type=int, default=0, help="IV.B two-point tasks of each variant"
     )
+    p.add_argument("--reseed", default="", help="two-point tasks to run again with other seeds")
+    p.add_argument("--reseeds", type=int, default=2, help="other seeds per --reseed task")
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel")
     p.add_argument("--keep", action="store_true", help="reuse runs made by other package code")
     p.add_argument("--out", default="benchmarks/results/original_budget")
@@ -284,18 +360,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     if unknown:
         raise SystemExit(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
     ivc_jobs, ivb_jobs = _jobs(args, variants)
+    again_jobs = _reseeded(args)
     start = time.perf_counter()
-    rows = run_jobs([*ivc_jobs, *ivb_jobs], describe=_describe, parallel=args.jobs, keep=args.keep)
+    every = [*ivc_jobs, *ivb_jobs, *again_jobs]
+    rows = run_jobs(every, describe=_describe, parallel=args.jobs, keep=args.keep)
     wall = time.perf_counter() - start
-    for row, (_, job) in zip(rows, [*ivc_jobs, *ivb_jobs], strict=True):
+    for row, (_, job) in zip(rows, every, strict=True):
         row["out"] = job.out
-    ivc, ivb = rows[: len(ivc_jobs)], rows[len(ivc_jobs) :]
+    n_ivc, n_ivb = len(ivc_jobs), len(ivb_jobs)
+    ivc, ivb, again = rows[:n_ivc], rows[n_ivc : n_ivc + n_ivb], rows[n_ivc + n_ivb :]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     table = summarize(ivc, ivb)
     write_csv(table, out / "summary.csv")
     text = markdown(table, command_line("paper_original_budget.py", argv), wall,
                     sum(r["reused"] for r in rows))  # fmt: skip
+    text += "\n".join(reseed_lines(ivb, again)) + ("\n" if again else "")
     (out / "summary.md").write_text(text)
     plot(ivc, ivb, out)
     print()

@@ -35,6 +35,15 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
             this (task units; default 0.01, one hundredth of the value range).
         action_bound: the action box is ``[-action_bound, 1 + action_bound]`` per coordinate
             (default 1.0, i.e. ``[-1, 2]``, wide around the value range ``[0, 1)``).
+        points: fixed via points instead of random ones, ``(n_points, 1 + d)`` rows of a time
+            index in ``{0, ..., T-1}`` and ``d`` values (``n_points`` is then their number):
+            the same task whatever the reset seed, to rerun one drawn task with other
+            optimizer seeds (``reset(seed=k)``'s points are ``reset``'s ``info["via_points"]``).
+        distance: how far a point is from the trajectory: ``"time"`` (default), from the
+            trajectory's value at the point's time index; ``"curve"``, from the nearest point of
+            the trajectory's graph, the polyline through ``(t / (T - 1), y_t)``, times scaled
+            onto ``[0, 1]`` (a reading of the paper's "distance of each target point to the
+            generated trajectory"; never more than the ``"time"`` distance).
         render_mode: None (no rendering).
 
     Spaces:
@@ -43,7 +52,8 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
             time index (as a float in ``[0, T-1]``) then its ``d`` values in ``[0, 1]``.
 
     Reward: minus the sum over via points of the Euclidean distance between the (executed)
-    trajectory at time ``k_i`` and point ``i``. The paper reports ``-reward / n_points``.
+    trajectory at time ``k_i`` and point ``i`` (with ``distance="curve"``: between point ``i``
+    and the trajectory's graph). The paper reports ``-reward / n_points``.
 
     ``reset`` info: ``via_points`` ``(n_points, 1 + d)`` (time index, then values),
     ``initial_trajectory`` zeros ``(T, d)``. ``step`` info: ``executed`` ``(T, d)``, ``errors``
@@ -59,7 +69,8 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
     (True, True)
 
     Version history:
-        - v0: first version (paper IV.B; no controller, values in [0, 1)).
+        - v0: first version (paper IV.B; no controller, values in [0, 1)); the ``distance``
+          and ``points`` options were added later, their defaults the first version's task.
     """
 
     task_family = "via_points"
@@ -72,14 +83,34 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
         controller: PDController | None = None,
         success_threshold: float = 0.01,
         action_bound: float = 1.0,
+        distance: str = "time",
+        points: Any = None,
         render_mode: str | None = None,
     ) -> None:
+        fixed = None
+        if points is not None:
+            fixed = np.array(points, dtype=np.float64)
+            if fixed.ndim != 2 or fixed.shape[0] < 1 or fixed.shape[1] != 1 + int(dim):
+                raise ValueError(
+                    f"points must be (n_points, 1 + dim) = (n, {1 + int(dim)}) rows of a time "
+                    f"index and {int(dim)} value(s), got shape {fixed.shape}"
+                )
+            k = fixed[:, 0]
+            if not (np.all(np.isfinite(fixed)) and np.all(k == np.round(k))
+                    and np.all((k >= 0) & (k <= horizon - 1))):  # fmt: skip
+                raise ValueError(
+                    f"points' time indices must be integers in [0, {horizon - 1}] and their "
+                    "values finite"
+                )
+            n_points = fixed.shape[0]
         if int(n_points) != n_points or n_points < 1:
             raise ValueError(f"n_points must be an integer >= 1, got {n_points!r}")
         if not success_threshold >= 0:
             raise ValueError(f"success_threshold must be >= 0, got {success_threshold!r}")
         if not (np.isfinite(action_bound) and action_bound >= 0):
             raise ValueError(f"action_bound must be finite and >= 0, got {action_bound!r}")
+        if distance not in ("time", "curve"):
+            raise ValueError(f"distance must be 'time' or 'curve', got {distance!r}")
         if controller is not None and not isinstance(controller, PDController):
             raise ValueError(f"controller must be None or a PDController, got {controller!r}")
         super().__init__(
@@ -92,14 +123,19 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
         self.n_points = int(n_points)
         self.controller = controller
         self.success_threshold = float(success_threshold)
+        self.distance = distance
         high = np.tile(np.r_[self.horizon - 1.0, np.ones(self.dim)], self.n_points)
         self.observation_space = spaces.Box(low=np.zeros_like(high), high=high, dtype=np.float64)
         self._via_points = np.zeros((self.n_points, 1 + self.dim))
+        self._fixed = fixed
 
     def _reset_task(self, options: dict[str, Any] | None) -> tuple[np.ndarray, dict[str, Any]]:
-        k = self.np_random.integers(0, self.horizon, size=self.n_points)
-        values = self.np_random.random((self.n_points, self.dim))
-        self._via_points = np.column_stack([k.astype(np.float64), values])
+        if self._fixed is not None:
+            self._via_points = self._fixed.copy()
+        else:
+            k = self.np_random.integers(0, self.horizon, size=self.n_points)
+            values = self.np_random.random((self.n_points, self.dim))
+            self._via_points = np.column_stack([k.astype(np.float64), values])
         info = {
             "via_points": self._via_points.copy(),
             "initial_trajectory": np.zeros((self.horizon, self.dim)),
@@ -108,8 +144,11 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
 
     def _execute(self, trajectory: np.ndarray) -> tuple[float, dict[str, Any]]:
         executed = trajectory if self.controller is None else self.controller.execute(trajectory)
-        k = self._via_points[:, 0].astype(np.intp)
-        errors = np.linalg.norm(executed[k] - self._via_points[:, 1:], axis=-1)
+        if self.distance == "curve":
+            errors = _curve_distances(executed, self._via_points)
+        else:
+            k = self._via_points[:, 0].astype(np.intp)
+            errors = np.linalg.norm(executed[k] - self._via_points[:, 1:], axis=-1)
         reward = -float(errors.sum())
         mean_error = float(errors.mean())
         info = {
@@ -120,3 +159,18 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
             "reward_distance": reward,
         }
         return reward, info
+
+
+def _curve_distances(trajectory: np.ndarray, via_points: np.ndarray) -> np.ndarray:
+    """Distance of each via point ``(k, y)`` to the polyline through ``(t, y_t)``, with times
+    ``t`` and ``k`` scaled by ``1 / (T - 1)``: the nearest point of each segment, then the
+    nearest segment. (n_points,)."""
+    T = trajectory.shape[0]
+    nodes = np.column_stack([np.arange(T) / (T - 1), trajectory])  # (T, 1 + d)
+    points = np.column_stack([via_points[:, 0] / (T - 1), via_points[:, 1:]])  # (n, 1 + d)
+    a, b = nodes[:-1], nodes[1:]  # segments (T - 1, 1 + d)
+    ab = b - a
+    ap = points[:, None, :] - a[None, :, :]  # (n, T - 1, 1 + d)
+    s = np.clip((ap * ab).sum(-1) / (ab * ab).sum(-1), 0.0, 1.0)  # times never repeat: > 0
+    nearest = a[None] + s[..., None] * ab[None]
+    return np.asarray(np.linalg.norm(points[:, None, :] - nearest, axis=-1).min(axis=1))

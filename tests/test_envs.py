@@ -322,11 +322,57 @@ def test_via_points_with_controller_scores_executed_path() -> None:
         ({"horizon": 1}, "horizon"),
         ({"success_threshold": -1.0}, "success_threshold"),
         ({"action_bound": np.inf}, "action_bound"),
+        ({"distance": "nearest"}, "distance"),
+        ({"points": [[1.0, 0.5, 0.5]]}, "points must be"),
+        ({"points": [[1.5, 0.5]]}, "time indices"),
+        ({"points": [[200.0, 0.5]]}, "time indices"),
     ],
 )
 def test_via_points_bad_kwargs_raise(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         ViaPointsEnv(**kwargs)
+
+
+def test_via_points_fixed_points_give_the_drawn_task_whatever_the_seed() -> None:
+    drawn = ViaPointsEnv(n_points=2).reset(seed=5)[1]["via_points"]
+    env = ViaPointsEnv(points=drawn.tolist())
+    assert env.n_points == 2
+    for seed in (0, 5, 99):
+        _, info = env.reset(seed=seed)
+        np.testing.assert_array_equal(info["via_points"], drawn)
+    traj = np.full((200, 1), 0.5)
+    other = ViaPointsEnv(n_points=2)
+    other.reset(seed=5)
+    assert env.step(traj)[1] == other.step(traj)[1]
+
+
+def test_via_points_curve_distance_is_the_distance_to_the_graph() -> None:
+    env = ViaPointsEnv(n_points=2, dim=1, horizon=11, distance="curve")
+    env.reset(seed=0)
+    env._via_points = np.array([[2.0, 0.5], [8.0, 0.0]])
+    step = np.where(np.arange(11) >= 5, 1.0, 0.0)[:, None]  # 0 up to t=4, 1 from t=5
+    _, reward, _, _, info = env.step(step)
+    # times scaled onto [0, 1]: the graph is flat at 0 up to t=0.4, jumps to 1 by t=0.5, flat
+    # after; each point is nearest to the jump segment, not to the flat parts (0.5 and 1 away)
+    jump = np.array([[0.4, 0.0], [0.5, 1.0]])
+    for i, p in enumerate([(0.2, 0.5), (0.8, 0.0)]):
+        a, b = jump
+        s = np.clip(np.dot(np.subtract(p, a), b - a) / np.dot(b - a, b - a), 0, 1)
+        to_jump = np.linalg.norm(np.subtract(p, a + s * (b - a)))
+        flat = 0.5 if i == 0 else 1.0
+        assert info["errors"][i] == pytest.approx(min(flat, to_jump))
+    assert reward == pytest.approx(-info["errors"].sum())
+    # never more than the time reading, on random trajectories and tasks
+    rng = np.random.default_rng(0)
+    timed = ViaPointsEnv(n_points=3, dim=2, horizon=50)
+    curve = ViaPointsEnv(n_points=3, dim=2, horizon=50, distance="curve")
+    for seed in range(5):
+        timed.reset(seed=seed)
+        curve.reset(seed=seed)
+        traj = rng.random((50, 2))
+        e_time = timed.step(traj)[4]["errors"]
+        e_curve = curve.step(traj)[4]["errors"]
+        assert np.all(e_curve <= e_time + 1e-12) and np.any(e_curve < e_time)
 
 
 # -- BasisAction ----------------------------------------------------------------------------------

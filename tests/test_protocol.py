@@ -97,3 +97,28 @@ def test_headline_marks_the_best_and_calls_differences_within_the_noise_level(pr
     assert promise[2] == (
         "| bottle_passing | 3/3 / 3/3 | 20 / 20 | behind | ahead | 8.0 s, 90%, 0.80 s |"
     )
+
+
+def test_a_candidate_default_is_judged_on_the_tuning_split_only(tmp_path: Path) -> None:
+    mp = pytest.MonkeyPatch()
+    mp.syspath_prepend(str(ROOT / "benchmarks"))
+    try:
+        cand = importlib.import_module("candidate_defaults")
+    finally:
+        mp.undo()
+    items = ["train_steps=100", "initial_noise=rel:0.1", "units=action_range"]
+    relative = cand.parse_settings(items)
+    assert relative == {"train_steps": 100, "initial_noise": ("rel", 0.1), "units": "action_range"}
+    families = list(cand.FAMILIES)
+    chosen, jobs = cand.plan(families, relative, tmp_path)
+    for name in families:
+        f = cand.FAMILIES[name]
+        mine = [job for key, job in jobs if key.startswith(f"{name}|")]
+        assert sorted(job.seed for job in mine) == sorted(2 * list(f.tune)), name
+        assert {job.seed for job in mine}.isdisjoint(f.test)
+    assert chosen["via_points"]["initial_noise"] == pytest.approx(0.3)  # 0.1 of the box [-1, 2]
+    assert cand.verdict([1.0, 1.2], [0.0, 0.1]) == "ahead"
+    assert cand.verdict([0.0, 0.1], [1.0, 1.2]) == "behind"
+    assert cand.verdict([0.0, 1.0], [0.1, 1.1]) == "level"
+    with pytest.raises(SystemExit, match="KEY=VALUE"):
+        cand.parse_settings(["train_steps"])

@@ -1,0 +1,158 @@
+"""A candidate default of RC-NMP+ against its current defaults, on the protocol's tuning split.
+
+The protocol (``benchmarks/protocol.py``, ``docs/benchmarks.md``) keeps a test split of task
+instances that no choice of settings may see. A new default is chosen here, on the tuning split
+of every family (:data:`protocol.FAMILIES`): RC-NMP+ with its defaults and with the candidate
+settings (``--set``, repeatable) run on each tuning instance, side by side, and the table says
+per family whether the candidate is ahead, level or behind (mean best reward at the budget;
+"level" within the larger standard error), how often it wins instance by instance, and what it
+costs per generation. The defaults' runs are the protocol's own tuning runs (the same folders
+under ``<out>/runs/<family>/rcnmp/default/``), reused when they exist.
+
+    .venv/bin/python benchmarks/candidate_defaults.py --jobs 2 --set train_steps=100
+    .venv/bin/python benchmarks/candidate_defaults.py --jobs 2 --set units=action_range \\
+        --set mutation_sigma=0.05 --name scale-free
+    .venv/bin/python benchmarks/candidate_defaults.py --set initial_noise=rel:0.2   # relative
+
+``rel:X`` is X times the family's action range (:func:`protocol.action_range`). Writes
+``<results>/<name>.md`` (default ``benchmarks/results/candidates/``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from _common import Job, command_line, machine_line, run_jobs, standard_error
+from protocol import FAMILIES, _describe, _job, _tag, action_range, resolve
+
+from rcnmp_opt.running.rundir import load_run
+
+
+def parse_settings(items: Sequence[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` items as settings: VALUE as JSON, ``rel:X`` as a relative value, else the
+    string itself."""
+    settings: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set expects KEY=VALUE, got {item!r}")
+        if text.startswith("rel:"):
+            settings[key] = ("rel", float(text[4:]))
+            continue
+        try:
+            settings[key] = json.loads(text)
+        except json.JSONDecodeError:
+            settings[key] = text
+    return settings
+
+
+def verdict(candidate: Sequence[float], defaults: Sequence[float]) -> str:
+    """``ahead``, ``behind`` or ``level`` (the means within the larger standard error)."""
+    a, b = float(np.mean(candidate)), float(np.mean(defaults))
+    se = max(standard_error(list(candidate)), standard_error(list(defaults)))
+    if abs(a - b) <= se or (np.isnan(se) and a == b):
+        return "level"
+    return "ahead" if a > b else "behind"
+
+
+def plan(
+    families: Sequence[str], relative: dict[str, Any], out: Path
+) -> tuple[dict[str, dict[str, Any]], list[tuple[str, Job]]]:
+    """Per family the candidate's absolute settings, and every run: the defaults and the
+    candidate on each instance of the family's tuning split (never its test split)."""
+    jobs, chosen = [], {}
+    for family in families:
+        f = FAMILIES[family]
+        settings = resolve(relative, action_range(f.env, f.kwargs(f.tune[0])))
+        chosen[family] = settings
+        for kind, s in (("default", {}), ("candidate", settings)):
+            for seed in f.tune:
+                jobs.append((f"{family}|{kind}", _job(family, f, "rcnmp", s, seed, _tag(s), out)))
+    return chosen, jobs
+
+
+def _per_generation(out: str) -> float:
+    run = load_run(out, population=False)
+    return float(run.history[-1].get("optimizer_time") or 0.0) / max(len(run.history), 1)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", required=True)
+    p.add_argument("--name", help="the candidate's name (default: its settings)")
+    p.add_argument("--families", default=",".join(FAMILIES), help="families (default all)")
+    p.add_argument("--jobs", type=int, default=1, help="runs in parallel")
+    p.add_argument("--keep", action="store_true", help="reuse runs made by other package code")
+    p.add_argument("--out", default="benchmarks/results/protocol", help="the protocol's folder")
+    p.add_argument("--results", default="benchmarks/results/candidates")
+    args = p.parse_args(argv)
+    families = [x for x in args.families.split(",") if x]
+    unknown = [x for x in families if x not in FAMILIES]
+    if unknown:
+        raise SystemExit(f"unknown families: {unknown}; known: {', '.join(FAMILIES)}")
+    relative = parse_settings(args.set)
+    chosen, jobs = plan(families, relative, Path(args.out))
+    print(f"{len(jobs)} runs on the tuning split of {len(families)} families", flush=True)
+    start = time.perf_counter()
+    rows = run_jobs(jobs, describe=_describe, parallel=args.jobs, keep=args.keep)
+    wall = time.perf_counter() - start
+    for row, (_, job) in zip(rows, jobs, strict=True):
+        row["per_generation"] = _per_generation(job.out)
+    name = args.name or "-".join(a.replace("=", "-") for a in args.set)
+    lines = [
+        f"# Candidate default `{name}` on the tuning split",
+        "",
+        f"`{command_line('candidate_defaults.py', argv)}`: {len(rows)} runs, "
+        f"{sum(not r['reused'] for r in rows)} run now, {wall / 60:.1f} min. {machine_line()}.",
+        "",
+        "RC-NMP+ with its defaults against the defaults with "
+        + ", ".join(f"`{k}={v}`" for k, v in relative.items())
+        + " (relative values resolved per family), on the protocol's tuning instances only. "
+        "Best reward at the budget, mean ± standard error; wins: instances where the candidate's "
+        "best reward is higher; optimizer seconds per generation.",
+        "",
+        "| family | instances | defaults | candidate | verdict | wins | s/gen defaults | "
+        "s/gen candidate |",
+        "|---|---:|---|---|---|---:|---:|---:|",
+    ]
+    counts = {"ahead": 0, "level": 0, "behind": 0}
+    for family in families:
+        d = [r for r in rows if r["key"] == f"{family}|default"]
+        c = [r for r in rows if r["key"] == f"{family}|candidate"]
+        db, cb = [r["best_reward"] for r in d], [r["best_reward"] for r in c]
+        v = verdict(cb, db)
+        counts[v] += 1
+        wins = sum(x > y for x, y in zip(cb, db, strict=True))
+        lines.append(
+            f"| {family} | {len(d)} | {np.mean(db):.4g} ± {standard_error(db):.2g} | "
+            f"{np.mean(cb):.4g} ± {standard_error(cb):.2g} | {v} | {wins}/{len(d)} | "
+            f"{statistics.median(r['per_generation'] for r in d):.2f} | "
+            f"{statistics.median(r['per_generation'] for r in c):.2f} |"
+        )
+    lines += [
+        "",
+        f"Ahead on {counts['ahead']}, level on {counts['level']}, behind on {counts['behind']} "
+        f"of {len(families)} families. Settings per family: "
+        + "; ".join(f"{k} {v}" for k, v in chosen.items())
+        + ".",
+        "",
+    ]
+    text = "\n".join(lines)
+    results = Path(args.results)
+    results.mkdir(parents=True, exist_ok=True)
+    (results / f"{name}.md").write_text(text)
+    print()
+    print(text, end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
