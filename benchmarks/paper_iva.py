@@ -1,8 +1,8 @@
 """Paper IV.A, stochastic sampling: RC-NMP's prior samples cover the demonstrations' range where
 CNMP's deterministic representation gives one curve (paper Fig. 2).
 
-The six demonstrations of DESIGN section 3 (three bumps up, three down, one start, one end) are
-the training set of three models, each trained for ``--train-steps`` mini-batch steps:
+The six demonstrations of the paper's Fig. 2 (:data:`SO`: three bumps up, three down, one start,
+one end) are the training set of three models, each trained for ``--train-steps`` mini-batch steps:
 
 - CNMP (:class:`rcnmp_opt.baselines.CNMP`, registry defaults): conditioned on the start point it
   predicts one mean curve with a standard deviation; its 20 "samples" coincide;
@@ -43,7 +43,8 @@ from _common import command_line, figure, save_png
 
 SO = [(0.65, -0.456), (0.45, -0.478), (0.35, -0.4102), (-0.65, 0.456), (-0.45, 0.478)]
 SO += [(-0.35, 0.4102)]
-"""``(s, o)`` of the six demonstrations (DESIGN section 3)."""
+"""``(s, o)`` of the six demonstrations ``y(x) = exp(-x^2 / (2 s^2)) / (sqrt(2 pi) s) + o``,
+``x`` in ``[-0.5, 0.5]`` at time ``x + 0.5`` (``docs/reproducing.md``, IV.A)."""
 N_SAMPLES = 20
 RANGE_FLOOR = 0.1
 """Coverage is measured where the demonstrations' range is at least this share of its largest."""
