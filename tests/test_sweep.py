@@ -133,3 +133,35 @@ def test_a_setting_added_since_a_run_was_made_counts_as_the_same_at_its_default(
     assert not same_settings(old, scaled)
     mutated = Job(ENV, "rcnmp", 0, 40, "unused", settings={"mutation_max": 0.5})
     assert not same_settings(old, mutated)
+
+
+def test_a_job_naming_a_setting_added_since_its_run_was_made_is_the_same_at_its_default() -> None:
+    from rcnmp_opt.rcnmp.config import RCNMPConfig
+    from rcnmp_opt.running.sweep import same_job
+
+    flat = rundir.jsonable(RCNMPConfig.paper().flat())  # every setting, as the ablation names them
+    job = Job(ENV, "rcnmp", 0, 40, "unused", settings=flat)
+    old = json.loads(json.dumps(job.identity()))
+    del old["settings"]["units"], old["settings"]["mutation_max"]
+    assert same_job(job.identity(), job) and same_job(old, job)
+    changed = Job(ENV, "rcnmp", 0, 40, "unused", settings={**flat, "units": "action_range"})
+    assert not same_job(old, changed)  # the added setting away from its default
+    assert not same_job({**old, "seed": 1}, job)
+    assert not same_job({**old, "settings": {**old["settings"], "gone": 1}}, job)
+    assert not same_job({**old, "settings": {**old["settings"], "beta": 0.5}}, job)
+    assert not same_job(None, job)
+
+
+def test_an_unfinished_run_lacking_a_setting_is_run_again_not_resumed(tmp_path: Path) -> None:
+    job = _jobs(tmp_path)[0]  # CMA-ES
+    first = run_sweep([job])[0]
+    meta_path, config_path = Path(job.out) / rundir.JOB_FILE, Path(job.out) / rundir.CONFIG_FILE
+    config = json.loads(config_path.read_text())
+    del config["settings"]["sigma0"]  # as if the field were added after the run was made
+    config_path.write_text(json.dumps(config))
+    assert run_sweep([job], check_code=False)[0].reused  # finished: the default stands in
+    meta = json.loads(meta_path.read_text())
+    meta_path.write_text(json.dumps({**meta, "finished": False}))
+    again = run_sweep([job], check_code=False)[0]  # unfinished: resuming needs exact settings
+    assert again.ok and not again.reused and again.best_reward == first.best_reward
+    assert "sigma0" in json.loads(config_path.read_text())["settings"]

@@ -15,9 +15,9 @@ What happens to a folder that already holds a run is the sweep's ``existing`` po
 - ``"refresh"``: reuse it when it was made by the same job (algorithm, preset, settings, env,
   seed, budget) and the same package code (a hash of the source that results depend on,
   :func:`code_version`; with ``check_code=False``, the same resolved settings instead,
-  :func:`same_settings`: a setting added to the config since the run was made counts as the
-  same when the job leaves it at its default); resume it when that run is unfinished; delete
-  and rerun it otherwise.
+  :func:`same_settings`; with either, a setting added to the config since the run was made
+  counts as the same when the job leaves it at its default, :func:`same_job`); resume it when
+  that run is unfinished; delete and rerun it otherwise.
 
 Each run folder gets a ``job.json``: the job, the code version, and whether the run finished.
 
@@ -57,6 +57,7 @@ __all__ = [
     "resolved_settings",
     "run_job",
     "run_sweep",
+    "same_job",
     "same_settings",
 ]
 
@@ -180,6 +181,27 @@ def resolved_settings(job: Job) -> dict[str, Any]:
         env.close()
 
 
+def same_job(recorded: Any, job: Job) -> bool:
+    """Whether a run folder's ``job.json`` job is ``job``: equal, or equal but for settings
+    ``job`` names that the recorded one lacks, each at its config default (a setting added to
+    the config since the run was made, which a job listing every setting now names)."""
+    now = job.identity()
+    if recorded == now:
+        return True
+    if not isinstance(recorded, dict) or not isinstance(recorded.get("settings"), dict):
+        return False
+    rest = {k: v for k, v in recorded.items() if k != "settings"}
+    if rest != {k: v for k, v in now.items() if k != "settings"}:
+        return False
+    old, new = recorded["settings"], now["settings"]
+    if set(old) - set(new) or any(old[k] != new[k] for k in old):
+        return False
+    from rcnmp_opt.algorithms import get_algorithm
+
+    defaults = rundir.jsonable(get_algorithm(job.algo).config_class().flat())
+    return all(k in defaults and new[k] == defaults[k] for k in set(new) - set(old))
+
+
 def same_settings(stored: Any, job: Job) -> bool:
     """Whether a run's ``config.json`` settings are the ones ``job`` resolves to now.
 
@@ -268,12 +290,15 @@ def run_job(
             if existing == "refuse":
                 raise FileExistsError(f"{folder} already holds a run")
             meta = _read_job(folder)
-            same = meta is not None and meta.get("job") == job.identity()
+            same = meta is not None and same_job(meta.get("job"), job)
             if same and check_code:
                 same = meta is not None and meta.get("code") == code_version()
             elif same:  # the code may differ: then the resolved settings must not
                 config = json.loads((folder / rundir.CONFIG_FILE).read_text())
-                same = same_settings(config.get("settings"), job)
+                if meta is not None and meta.get("finished"):
+                    same = same_settings(config.get("settings"), job)
+                else:  # resuming needs the very settings (a field added since: run it again)
+                    same = config.get("settings") == resolved_settings(job)
             if same and meta is not None and meta.get("finished"):
                 return _result(job, folder, reused=True)
             if existing == "refresh" and not same:
