@@ -25,7 +25,8 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
     values), as the paper notes; they are not filtered out.
 
     Args:
-        n_points: number of via points (the paper uses 2 to 5), >= 1.
+        n_points: number of via points (the paper uses 2 to 5), >= 1 (default 3; with
+            ``points``, their number, which a given ``n_points`` must equal).
         dim: task-space dimension ``d``, >= 1.
         horizon: number of time points ``T``, >= 2.
         controller: None (default, as in the paper): the trajectory is scored as given; or a
@@ -36,9 +37,9 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
         action_bound: the action box is ``[-action_bound, 1 + action_bound]`` per coordinate
             (default 1.0, i.e. ``[-1, 2]``, wide around the value range ``[0, 1)``).
         points: fixed via points instead of random ones, ``(n_points, 1 + d)`` rows of a time
-            index in ``{0, ..., T-1}`` and ``d`` values (``n_points`` is then their number):
-            the same task whatever the reset seed, to rerun one drawn task with other
-            optimizer seeds (``reset(seed=k)``'s points are ``reset``'s ``info["via_points"]``).
+            index in ``{0, ..., T-1}`` and ``d`` values: the same task whatever the reset
+            seed, to rerun one drawn task with other optimizer seeds (the points of
+            ``reset(seed=k)`` are its ``info["via_points"]``).
         distance: how far a point is from the trajectory: ``"time"`` (default), from the
             trajectory's value at the point's time index; ``"curve"``, from the nearest point of
             the trajectory's graph, the polyline through ``(t / (T - 1), y_t)``, times scaled
@@ -77,7 +78,7 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
 
     def __init__(
         self,
-        n_points: int = 3,
+        n_points: int | None = None,
         dim: int = 1,
         horizon: int = 200,
         controller: PDController | None = None,
@@ -102,7 +103,13 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
                     f"points' time indices must be integers in [0, {horizon - 1}] and their "
                     "values finite"
                 )
+            if n_points is not None and n_points != fixed.shape[0]:
+                raise ValueError(
+                    f"n_points is {n_points!r} but points holds {fixed.shape[0]} via points"
+                )
             n_points = fixed.shape[0]
+        if n_points is None:
+            n_points = 3
         if int(n_points) != n_points or n_points < 1:
             raise ValueError(f"n_points must be an integer >= 1, got {n_points!r}")
         if not success_threshold >= 0:

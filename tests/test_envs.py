@@ -326,6 +326,7 @@ def test_via_points_with_controller_scores_executed_path() -> None:
         ({"points": [[1.0, 0.5, 0.5]]}, "points must be"),
         ({"points": [[1.5, 0.5]]}, "time indices"),
         ({"points": [[200.0, 0.5]]}, "time indices"),
+        ({"n_points": 3, "points": [[1.0, 0.5]]}, "n_points is 3 but points holds 1"),
     ],
 )
 def test_via_points_bad_kwargs_raise(kwargs: dict, match: str) -> None:
