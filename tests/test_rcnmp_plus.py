@@ -179,6 +179,36 @@ def test_elite_latents_lie_near_the_elite_posterior_means() -> None:
     assert np.median(nearest) < 0.25 * np.median(prior_nearest)
 
 
+def test_elite_gaussian_latents_follow_the_weighted_elite_mean_and_scatter() -> None:
+    from rcnmp_opt.rcnmp.strategies import EliteGaussianLatents
+
+    class Fake:  # five elite encodings along one axis, posterior variance 1e-4
+        mu = torch.tensor([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [4.0, 0.0]])
+        logvar = torch.full((5, 2), float(np.log(1e-4)))
+
+        def standard_normal(self, n: int, g: torch.Generator) -> torch.Tensor:
+            return torch.randn((n, 2), generator=g)
+
+        def elite_indices(self) -> np.ndarray:
+            return np.arange(5)
+
+        def encode_entries(self, index: np.ndarray, g: torch.Generator):  # type: ignore[no-untyped-def]
+            return self.mu[index], self.logvar[index]
+
+    settings = RCNMPConfig(latent_sampling="elite_gaussian").population
+    z = EliteGaussianLatents(settings).sample(Fake(), 20000, torch.Generator().manual_seed(0))
+    w = np.log(5.5) - np.log(np.arange(1, 6))
+    w /= w.sum()
+    mean = w @ np.arange(5.0)  # nearer the best (0) than the plain mean 2
+    var = w @ (np.arange(5.0) - mean) ** 2 + 1e-4
+    assert z.shape == (20000, 2) and mean < 1.5
+    assert z[:, 0].mean().item() == pytest.approx(mean, abs=0.03)
+    assert z[:, 0].var().item() == pytest.approx(var, rel=0.05)
+    assert z[:, 1].std().item() == pytest.approx(0.01, rel=0.05)  # no scatter: the posterior's
+    opt = _told(generations=2, latent_sampling="elite_gaussian")  # in a real run, end to end
+    assert all(np.isfinite(c.trajectory).all() for c in opt.ask())
+
+
 def test_one_fifth_rule_narrows_after_failures_and_widens_after_successes() -> None:
     opt = _told(mutation_adaptation="one_fifth", mutation_sigma=0.1, mutation_min=0.001)
     start = opt.step_size.sigma

@@ -13,6 +13,7 @@ not another ``if`` in the optimizer:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
@@ -215,10 +216,38 @@ class EliteLatents:
         return mu + self.settings.elite_scale * torch.exp(0.5 * logvar) * eps
 
 
+@dataclass
+class EliteGaussianLatents:
+    """One Gaussian fitted to the elite's encodings (an RC-NMP+ option, after CMA-ES's
+    recombination): its mean the rank-weighted mean of the elite's posterior means (weights
+    ``log(k + 1/2) - log(rank)``, best first), its covariance their weighted scatter plus their
+    weighted posterior variance, times ``elite_scale ** 2``. The samples spread along the
+    directions in which the elite differ, around a point nearer the best."""
+
+    settings: PopulationSettings
+
+    def sample(self, opt: RCNMPOptimizer, n: int, generator: torch.Generator) -> torch.Tensor:
+        import torch
+
+        eps = opt.standard_normal(n, generator)
+        elite = opt.elite_indices()
+        mu, logvar = opt.encode_entries(elite, generator)  # (k, L), best first
+        k = len(elite)
+        ranks = torch.arange(1, k + 1, dtype=mu.dtype, device=mu.device)
+        w = math.log(k + 0.5) - torch.log(ranks)
+        w = w / w.sum()
+        mean = w @ mu
+        dev = mu - mean
+        cov = (w[:, None] * dev).T @ dev + torch.diag(w @ logvar.exp())
+        chol = torch.linalg.cholesky(cov)  # positive definite: the variance term is > 0
+        return mean + self.settings.elite_scale * eps @ chol.T
+
+
 LATENT_SAMPLERS: dict[str, Callable[[PopulationSettings], LatentSampler]] = {
     "prior": PriorLatents,
     "posterior": PosteriorLatents,
     "elite": EliteLatents,
+    "elite_gaussian": EliteGaussianLatents,
 }
 """``population.latents`` -> the sampler's class (built from the population settings)."""
 
