@@ -174,11 +174,9 @@ class PopulationSettings(SettingsGroup):
     }
 
     latents: Literal["prior", "posterior", "elite", "elite_gaussian"] = "elite"
-    """Latent sampling: the prior N(0, v I) (paper, bottle), the best's posterior, elites', or one
-    Gaussian fitted to the elite ("elite_gaussian")."""
+    """Latent sampling: prior N(0, v I) (paper), the best's posterior, elites', their Gaussian."""
     elite_scale: float = 1.0
-    """Noise around an elite's posterior mean, in units of its standard deviation (with
-    "elite_gaussian": the fitted Gaussian's standard deviation multiplier)."""
+    """Noise around an elite's posterior mean (or the elite Gaussian's spread), in its std units."""
     prior_variance_max: float = 10.0
     """Prior variance v = min(generation + 1, prior_variance_max) (paper: 10)."""
     posterior_variance_add: float = 14.0
