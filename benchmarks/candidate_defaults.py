@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 from _common import Job, command_line, machine_line, run_jobs, standard_error
-from protocol import FAMILIES, _describe, _job, _tag, action_range, resolve
+from protocol import FAMILIES, _describe, _job, _tag, _verdict, action_range, resolve
 
 from rcnmp_opt.running.rundir import load_run
 
@@ -55,12 +55,14 @@ def parse_settings(items: Sequence[str]) -> dict[str, Any]:
 
 
 def verdict(candidate: Sequence[float], defaults: Sequence[float]) -> str:
-    """``ahead``, ``behind`` or ``level`` (the means within the larger standard error)."""
-    a, b = float(np.mean(candidate)), float(np.mean(defaults))
-    se = max(standard_error(list(candidate)), standard_error(list(defaults)))
-    if abs(a - b) <= se or (np.isnan(se) and a == b):
-        return "level"
-    return "ahead" if a > b else "behind"
+    """``ahead``, ``behind`` or ``level`` (the means within the larger standard error), as the
+    protocol's tables judge (:func:`protocol._verdict`)."""
+
+    def summary(values: Sequence[float]) -> dict[str, float]:
+        return {"best_reward_mean": float(np.mean(values)),
+                "best_reward_se": standard_error(list(values))}  # fmt: skip
+
+    return _verdict(summary(candidate), summary(defaults))
 
 
 def plan(

@@ -181,6 +181,34 @@ def resolved_settings(job: Job) -> dict[str, Any]:
         env.close()
 
 
+_ABSENT = object()
+
+
+def _same_but_added(old: dict[str, Any], new: dict[str, Any], defaults: Any) -> bool:
+    """Whether ``old`` equals ``new`` but for keys ``new`` adds, each at its value in
+    ``defaults`` (nested dicts compared alike): settings added to a config since ``old`` was
+    written, left at their defaults."""
+    if set(old) - set(new):  # a setting the config no longer has
+        return False
+    for key, value in new.items():
+        base = defaults.get(key, _ABSENT) if isinstance(defaults, dict) else _ABSENT
+        if key not in old:
+            if base is _ABSENT or value != base:
+                return False
+        elif isinstance(value, dict) and isinstance(old[key], dict):
+            if not _same_but_added(old[key], value, base):
+                return False
+        elif old[key] != value:
+            return False
+    return True
+
+
+def _config_class(job: Job) -> Any:
+    from rcnmp_opt.algorithms import get_algorithm
+
+    return get_algorithm(job.algo).config_class
+
+
 def same_job(recorded: Any, job: Job) -> bool:
     """Whether a run folder's ``job.json`` job is ``job``: equal, or equal but for settings
     ``job`` names that the recorded one lacks, each at its config default (a setting added to
@@ -193,13 +221,8 @@ def same_job(recorded: Any, job: Job) -> bool:
     rest = {k: v for k, v in recorded.items() if k != "settings"}
     if rest != {k: v for k, v in now.items() if k != "settings"}:
         return False
-    old, new = recorded["settings"], now["settings"]
-    if set(old) - set(new) or any(old[k] != new[k] for k in old):
-        return False
-    from rcnmp_opt.algorithms import get_algorithm
-
-    defaults = rundir.jsonable(get_algorithm(job.algo).config_class().flat())
-    return all(k in defaults and new[k] == defaults[k] for k in set(new) - set(old))
+    defaults = rundir.jsonable(_config_class(job)().flat())
+    return _same_but_added(recorded["settings"], now["settings"], defaults)
 
 
 def same_settings(stored: Any, job: Job) -> bool:
@@ -210,30 +233,8 @@ def same_settings(stored: Any, job: Job) -> bool:
     the run had), so that an upgrade does not make every finished run stale."""
     if not isinstance(stored, dict):
         return False
-    resolved = resolved_settings(job)
-    if stored == resolved:
-        return True
-    from rcnmp_opt.algorithms import get_algorithm
-
-    config_class = get_algorithm(job.algo).config_class
-    defaults = rundir.jsonable(config_class().to_dict())
-
-    def match(old: dict[str, Any], new: dict[str, Any], default: Any) -> bool:
-        if set(old) - set(new):  # a setting the config no longer has
-            return False
-        for key, value in new.items():
-            base = default.get(key) if isinstance(default, dict) else None
-            if key not in old:
-                if value != base:
-                    return False
-            elif isinstance(value, dict) and isinstance(old[key], dict):
-                if not match(old[key], value, base):
-                    return False
-            elif old[key] != value:
-                return False
-        return True
-
-    return match(stored, resolved, defaults)
+    defaults = rundir.jsonable(_config_class(job)().to_dict())
+    return _same_but_added(stored, resolved_settings(job), defaults)
 
 
 # ---------------------------------------------------------------------------------- one job
