@@ -11,7 +11,8 @@ time, the training steps per second and the final training loss (the model must 
 the default configuration is timed too, alternating generation by generation on the same
 machine, so the two medians and their ratio come from one run.
 
-Target (issue 2): a median of 1.0 s or less per generation on 2 CPU cores.
+Targets: a median of 1.0 s or less per generation on 2 CPU cores (issue 2), now 0.3 s
+(issue 15, without losing the fit: compare the final NLL with the defaults').
 """
 
 from __future__ import annotations
@@ -64,13 +65,14 @@ def main() -> None:
     opt = RCNMPOptimizer.from_env(env, seed=args.seed, **overrides)
     ref = RCNMPOptimizer.from_env(env, seed=args.seed) if overrides else None
     c = opt.config
-    times, ref_times, fits = [], [], []
+    times, ref_times, fits, steps = [], [], [], []
     for _ in range(args.generations):
         t = _generation(opt, env)
         if ref is not None:
             t_ref = _generation(ref, env)
         if opt.generation > 1:  # generation 0 trains from scratch with train_steps_first
             times.append(t)
+            steps.append(opt.last_train_steps)
             if ref is not None:
                 ref_times.append(t_ref)
         fits.append(dict(opt.last_loss))
@@ -94,15 +96,20 @@ def main() -> None:
             f"defaults, alternating with it: median {ref_med:.3f} s; "
             f"ratio {med / ref_med:.2f}x the defaults' time"
         )
+    mean_steps = statistics.mean(steps)
     print(
-        f"training throughput: {c.get('train_steps') / med:.0f} steps/s (upper bound: ask included)"
+        f"training steps per generation: mean {mean_steps:.0f} (configured "
+        f"{c.get('train_steps')}), {mean_steps / med:.0f} steps/s (upper bound: ask included)"
     )
     last = fits[-1]
     print(
         f"final training loss: {last['loss']:.3f} (NLL per point {last['nll']:.3f}, "
         f"KL {last['kl']:.3f}); generation-1 loss: {fits[0]['loss']:.3f}"
     )
-    print(f"target 1.0 s: {'met' if med <= 1.0 else 'MISSED'}")
+    if ref is not None:
+        r = ref.last_loss
+        print(f"defaults' final training loss: {r['loss']:.3f} (NLL per point {r['nll']:.3f})")
+    print(f"target 0.3 s (issue 15; 1.0 s before): {'met' if med <= 0.3 else 'MISSED'}")
 
 
 if __name__ == "__main__":

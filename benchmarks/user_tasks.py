@@ -45,6 +45,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "rcnmp-grow": {"mutation_max": 0.4},
     "rcnmp-range": RANGE,
     "rcnmp-range-pop20": {**RANGE, "population_size": 20},
+    "rcnmp-refine": {"refine_fraction": 0.25},
+    "rcnmp-range-refine": {**RANGE, "refine_fraction": 0.25},
 }
 
 

@@ -109,6 +109,7 @@ def test_new_fields_are_validated() -> None:
         dict(initial_knots=2),
         dict(replay_keep_elite=-1),
         dict(elite_latent_scale=-0.1),
+        dict(refine_fraction=1.5),
         dict(normalize_trajectories="median"),
         dict(decoder_basis=1),
         dict(decoder_basis=-2),
@@ -224,6 +225,32 @@ def test_one_fifth_rule_narrows_after_failures_and_widens_after_successes() -> N
     assert opt.step_size.sigma == pytest.approx(min(0.1, narrowed * np.exp(0.5)))
     schedule = _told(mutation_adaptation="schedule")
     assert schedule.current_mutation_scale() == schedule.config.mutation_scale(1)
+
+
+def test_refinement_candidates_mutate_the_best_with_their_own_step_size() -> None:
+    opt = _told(refine_fraction=0.25, mutation_sigma=0.1, mutation_min=0.001)
+    best = opt.buffer.trajectories[opt.buffer.best_index()].copy()
+    cands = opt.ask()
+    local = [c for c in cands if c.origin == "best+mutation"]
+    assert len(local) == 3 and all(c.origin != "best+mutation" for c in cands[:9])
+    dev = np.stack([c.trajectory for c in local]) - best
+    assert 0.03 < dev.std() < 0.3  # the best plus noise of about sigma 0.1
+    assert len({round(float(d.sum()), 9) for d in dev}) == 3  # three different draws
+    # Only the local candidates beat the best: the model's rule narrows, the local one widens
+    # (capped at sigma), judged on their own candidates.
+    rewards = [1e6 if c.origin == "best+mutation" else -1e6 for c in cands]
+    opt.step_size.sigma = opt.refine_step.sigma = 0.05
+    opt.tell(cands, rewards)
+    assert opt.step_size.success_rate == 0.0 and opt.refine_step.success_rate == 1.0
+    assert opt.step_size.sigma < 0.05 < opt.refine_step.sigma == pytest.approx(0.05 * np.exp(0.5))
+    clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **opt.state_dict()["config"])
+    clone.load_state_dict(opt.state_dict())
+    assert clone.refine_step.sigma == opt.refine_step.sigma
+    # Off by default, and no refinement without mutation.
+    assert all(c.origin != "best+mutation" for c in _told().ask())
+    assert all(
+        c.origin != "best+mutation" for c in _told(refine_fraction=0.5, mutation=False).ask()
+    )
 
 
 def test_elite_archive_keeps_the_best_entries_the_paper_buffer_forgets() -> None:
@@ -412,6 +439,18 @@ def test_the_late_training_budget_applies_from_its_generation() -> None:
     opt = _told(train_steps_first=7, train_steps=5, train_steps_late=2, train_late_generation=3,
                 generations=5)  # fmt: skip
     assert opt.trained_steps == 7 + 5 + 5 + 2 + 2
+
+
+def test_training_stops_early_once_the_window_loss_stops_falling() -> None:
+    from rcnmp_opt.rcnmp.optimizer import STOP_WINDOW
+
+    base = dict(train_steps_first=30, train_steps=200, generations=3)
+    eager = _told(train_stop_tolerance=1e9, **base)  # no window falls by that much
+    assert eager.last_train_steps == 2 * STOP_WINDOW  # the first comparison stops it
+    assert eager.trained_steps == 30 + 2 * 2 * STOP_WINDOW  # the first training is never cut
+    assert _told(train_stop_tolerance=None, **base).trained_steps == 30 + 2 * 200
+    with pytest.raises(ValueError, match="train_stop_tolerance"):
+        RCNMPConfig(train_stop_tolerance=-0.1)
 
 
 def test_the_one_fifth_rule_grows_past_sigma_up_to_mutation_max() -> None:

@@ -104,6 +104,7 @@ class TrainingSettings(SettingsGroup):
         "steps": "train_steps",
         "steps_late": "train_steps_late",
         "late_generation": "train_late_generation",
+        "stop_tolerance": "train_stop_tolerance",
         "elite_share": "train_elite_share",
         "normalization": "normalize_trajectories",
         "normalization_floor": "normalize_floor",
@@ -127,6 +128,8 @@ class TrainingSettings(SettingsGroup):
     """Adam steps after every generation from ``late_generation`` on (None: ``steps``)."""
     late_generation: int = 5
     """The first generation whose training uses ``steps_late`` (0-based; paper: 5)."""
+    stop_tolerance: float | None = None
+    """Stop a warm-started training once its loss falls by less than this share (None: never)."""
     reward_condition: Literal["value", "rank"] = "rank"
     """The network's reward input: the reward mapped onto [0, 1] ("value", paper) or its rank."""
     elite_share: float = 0.5
@@ -145,6 +148,7 @@ class TrainingSettings(SettingsGroup):
         check_int(self, "steps", 0)
         check_int(self, "steps_late", 0, optional=True)
         check_int(self, "late_generation", 1)
+        check_number(self, "stop_tolerance", optional=True)
         check_choice(self, "reward_condition", REWARD_CONDITIONS)
         check_fraction(self, "elite_share")
         check_choice(self, "normalization", NORMALIZATIONS)
@@ -187,6 +191,8 @@ class PopulationSettings(SettingsGroup):
     """Share of the population made by crossover, rounded down to an even count (paper: 0.5)."""
     crossover_range: tuple[float, float] = (0.05, 0.75)
     """Cut time drawn uniformly in this range of normalized time (paper: [10, 150) of 200)."""
+    refine_fraction: float = 0.0
+    """Share that is the best trajectory so far plus its own 1/5th-rule noise (RC-NMP+ option)."""
 
     def __post_init__(self) -> None:
         check_choice(self, "latents", LATENT_SAMPLERS)
@@ -196,6 +202,7 @@ class PopulationSettings(SettingsGroup):
         if not isinstance(self.crossover, bool):
             raise ValueError(f"crossover must be True or False, got {self.crossover!r}")
         check_fraction(self, "crossover_fraction")
+        check_fraction(self, "refine_fraction")
         try:
             lo, hi = (float(x) for x in self.crossover_range)
         except (TypeError, ValueError):

@@ -45,10 +45,18 @@ from rcnmp_opt.rcnmp.strategies import (
     REWARD_CONDITIONS,
     STEP_SIZES,
     Normalizer,
+    OneFifthRule,
     unit_scale,
 )
 
-__all__ = ["RCNMPConfig", "RCNMPOptimizer"]
+__all__ = ["REFINE_ORIGIN", "RCNMPConfig", "RCNMPOptimizer"]
+
+STOP_WINDOW = 20
+"""Steps per window of ``training.stop_tolerance``'s early stop (the loss is compared window to
+window, since one mini-batch's loss is noisy)."""
+
+REFINE_ORIGIN = "best+mutation"
+"""The origin of the refinement candidates (``population.refine_fraction``)."""
 
 
 class RCNMPOptimizer(BaseOptimizer):
@@ -134,8 +142,14 @@ class RCNMPOptimizer(BaseOptimizer):
         self.reward_condition = REWARD_CONDITIONS[c.training.reward_condition]
         self.latent_sampler = LATENT_SAMPLERS[c.population.latents](c.population)
         self.step_size = STEP_SIZES[c.mutation.adaptation](c.mutation)
+        self.refine_step = OneFifthRule(c.mutation)
+        """The step size of the refinement candidates (``population.refine_fraction``): a
+        success is a candidate better than the best so far, as in a (1+lambda) evolution
+        strategy."""
         self.trained_steps = 0
         """Adam steps taken so far."""
+        self.last_train_steps = 0
+        """Adam steps of the last training (fewer than configured when it stopped early)."""
         self.last_loss: dict[str, float] = {}
         """Loss, NLL and KL of the last training step."""
 
@@ -156,10 +170,14 @@ class RCNMPOptimizer(BaseOptimizer):
             return self._initial_population(n)
         c = self.config
         p = c.population
-        n_cross = int(n * p.crossover_fraction) // 2 * 2 if p.crossover and n >= 2 else 0
-        n_sample = n - n_cross
+        n_refine = round(n * p.refine_fraction) if c.mutation.enabled else 0
+        n_model = n - n_refine
+        n_cross = (
+            int(n_model * p.crossover_fraction) // 2 * 2 if p.crossover and n_model >= 2 else 0
+        )
+        n_sample = n_model - n_cross
         with torch_threads(c.num_threads), torch.no_grad():
-            z = self.sample_latents(n, self.torch_rng)  # 1. latents
+            z = self.sample_latents(n_model, self.torch_rng)  # 1. latents
             samples = self.decode(z[:n_sample])  # 2. decoded at the best reward
             children = self._crossover(z[n_sample:])  # 3. crossover
         trajs = np.concatenate([samples, children])
@@ -169,6 +187,11 @@ class RCNMPOptimizer(BaseOptimizer):
             sigma[n_sample:] *= c.mutation.crossover_scale
             trajs = trajs + self._noise(len(trajs), sigma)
             origins = [o + "+mutation" for o in origins]
+        if n_refine:  # local search around the best so far, with its own step size
+            best = self.buffer.trajectories[self.buffer.best_index()]
+            local = best + self._noise(n_refine, self.refine_step.scale(self.generation))
+            trajs = np.concatenate([trajs, local])
+            origins += [REFINE_ORIGIN] * n_refine
         return [Proposal(t, o) for t, o in zip(trajs, origins, strict=True)]
 
     def _initial_population(self, n: int) -> list[Proposal]:
@@ -287,16 +310,23 @@ class RCNMPOptimizer(BaseOptimizer):
 
     # ------------------------------------------------------------------ tell
     def _update(self, batch: list[Evaluation]) -> None:
-        # The step size is judged against the buffer the generation was proposed from.
+        # The step sizes are judged against the buffer the generation was proposed from.
         threshold = self.buffer.rewards[self.elite_indices()[-1]] if len(self.buffer) else None
+        best = float(self.buffer.rewards.max()) if len(self.buffer) else None
         self._store(batch)  # 6. buffer
-        if threshold is not None and batch:  # 7. adapt (failed rollouts are -inf: no success)
-            self.step_size.adapt(np.array([e.reward for e in batch]), float(threshold))
+        model = [e.reward for e in batch if e.candidate.origin != REFINE_ORIGIN]
+        local = [e.reward for e in batch if e.candidate.origin == REFINE_ORIGIN]
+        if threshold is not None and model:  # 7. adapt (failed rollouts are -inf: no success)
+            self.step_size.adapt(np.array(model), float(threshold))
+        if best is not None and local:
+            self.refine_step.adapt(np.array(local), best)
         if len(self.buffer) == 0:
             return
         t = self.config.training
+        first = not self.is_trained
+        tolerance = None if first else t.stop_tolerance
         with torch_threads(self.config.num_threads):  # 8. train
-            self._train(t.steps_after(self.generation, first=not self.is_trained))
+            self._train(t.steps_after(self.generation, first=first), tolerance)
 
     def _store(self, batch: list[Evaluation]) -> None:
         """Add a told generation to the buffer; failed rollouts are never trained on, and the
@@ -310,7 +340,10 @@ class RCNMPOptimizer(BaseOptimizer):
         if ok:
             self.buffer.add_generation(*_arrays(ok), self.rng)
 
-    def _train(self, steps: int) -> None:
+    def _train(self, steps: int, tolerance: float | None = None) -> None:
+        """``steps`` Adam steps on the buffer; with a ``tolerance``, stop early once the mean
+        loss of a window of :data:`STOP_WINDOW` steps is not below the previous window's by at
+        least that share of it."""
         t = self.config.training
         trajs_np = self.buffer.trajectories
         if self.normalizer.active:
@@ -323,7 +356,10 @@ class RCNMPOptimizer(BaseOptimizer):
         noise = self.torch_rng if self.device.type == "cpu" else None
         self.model.train()
         total = nll = kl = torch.zeros(())
-        for _ in range(steps):
+        window = torch.zeros(())
+        previous: float | None = None
+        done = 0
+        for done in range(1, steps + 1):
             b = sample_batch(
                 trajs, rewards, t.batch_size, t.obs_max, t.n_targets, self.torch_rng, weights=w
             )
@@ -332,8 +368,17 @@ class RCNMPOptimizer(BaseOptimizer):
             self._adam.zero_grad(set_to_none=True)
             total.backward()
             self._adam.step()
+            if tolerance is None:
+                continue
+            window = window + total.detach()
+            if done % STOP_WINDOW == 0:
+                mean = window.item() / STOP_WINDOW
+                if previous is not None and previous - mean < tolerance * abs(previous):
+                    break
+                previous, window = mean, torch.zeros(())
         self.model.eval()
-        self.trained_steps += steps
+        self.trained_steps += done
+        self.last_train_steps = done
         self.last_loss = {"loss": total.item(), "nll": nll.item(), "kl": kl.item()}
 
     # ------------------------------------------------------------------ state
@@ -347,6 +392,7 @@ class RCNMPOptimizer(BaseOptimizer):
             "trained_steps": self.trained_steps,
             "last_loss": self.last_loss,
             **self.step_size.state_dict(),
+            **{f"refine_{k}": v for k, v in self.refine_step.state_dict().items()},
         }
 
     def _load_algo_state(self, state: dict[str, Any]) -> None:
@@ -375,6 +421,10 @@ class RCNMPOptimizer(BaseOptimizer):
         self.trained_steps = int(state["trained_steps"])
         self.last_loss = dict(state["last_loss"])
         self.step_size.load_state_dict(state)
+        prefix = "refine_"
+        self.refine_step.load_state_dict(
+            {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+        )
 
 
 def _device(name: str) -> torch.device:
