@@ -71,6 +71,7 @@ CHANGES: dict[str, tuple[str, ...]] = {
     "reward features": ("reward_features",),
     "step size 3e-3 and KL weight": ("learning_rate", "beta"),
     "quiet crossover children": ("crossover_mutation",),
+    "generations of 20 with early-stopped training": ("population_size", "train_stop_tolerance"),
 }
 
 #: options the defaults leave off, measured switched on

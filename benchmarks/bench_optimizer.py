@@ -1,8 +1,9 @@
 """Time one RC-NMP generation (``ask`` + ``tell``, training included) with the bottle defaults.
 
-T = 200, d = 2, 40 candidates per generation; rewards come from the planar bottle task so that
-the replay buffer holds what a real run holds. Prints the median and spread of the generation
-time, the training steps per second and the final training loss (the model must still fit).
+T = 200, d = 2, 40 candidates per generation (``--population``; the defaults use 20); rewards
+come from the planar bottle task so that the replay buffer holds what a real run holds. Prints
+the median and spread of the generation time, the training steps per second and the final
+training loss (the model must still fit).
 
     .venv/bin/python benchmarks/bench_optimizer.py [--generations 12] [--seed 0]
     .venv/bin/python benchmarks/bench_optimizer.py --set decoder_basis=0   # a changed default
@@ -52,6 +53,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--generations", type=int, default=12)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--population", type=int, default=40, help="candidates a generation (the target's 40)"
+    )
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = parser.parse_args()
     overrides = {}
@@ -62,8 +66,9 @@ def main() -> None:
         overrides[key] = _value(value)
 
     env = gym.make("rcnmp/BottlePassing2D-v0")
-    opt = RCNMPOptimizer.from_env(env, seed=args.seed, **overrides)
-    ref = RCNMPOptimizer.from_env(env, seed=args.seed) if overrides else None
+    size = {"population_size": args.population}
+    opt = RCNMPOptimizer.from_env(env, seed=args.seed, **{**size, **overrides})
+    ref = RCNMPOptimizer.from_env(env, seed=args.seed, **size) if overrides else None
     c = opt.config
     times, ref_times, fits, steps = [], [], [], []
     for _ in range(args.generations):

@@ -42,9 +42,9 @@ RANGE = {  # noise in fractions of the action range
 }
 VARIANTS: dict[str, dict[str, Any]] = {
     "rcnmp": {},
+    "rcnmp-previous": {"population_size": 40, "train_stop_tolerance": None},  # before 12/2026
     "rcnmp-grow": {"mutation_max": 0.4},
     "rcnmp-range": RANGE,
-    "rcnmp-range-pop20": {**RANGE, "population_size": 20},
     "rcnmp-refine": {"refine_fraction": 0.25},
     "rcnmp-range-refine": {**RANGE, "refine_fraction": 0.25},
 }

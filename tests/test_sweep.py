@@ -152,6 +152,28 @@ def test_a_job_naming_a_setting_added_since_its_run_was_made_is_the_same_at_its_
     assert not same_job(None, job)
 
 
+def test_a_setting_whose_default_changed_after_it_was_added_matches_its_old_behaviour() -> None:
+    from rcnmp_opt.rcnmp.config import RCNMPConfig
+    from rcnmp_opt.running.sweep import resolved_settings, same_job, same_settings
+
+    # train_stop_tolerance was added as None (no early stop), then the default became 0.02: a
+    # run recorded without it trained every step, so only a job asking for None is that run.
+    assert RCNMPConfig().training.stop_tolerance is not None
+    assert RCNMPConfig.before_added["train_stop_tolerance"] is None
+    off = Job(ENV, "rcnmp", 0, 40, "unused", settings={"train_stop_tolerance": None})
+    old = json.loads(json.dumps(resolved_settings(off)))
+    del old["training"]["stop_tolerance"]
+    assert same_settings(old, off)
+    assert not same_settings(old, Job(ENV, "rcnmp", 0, 40, "unused"))  # today's default
+    flat = rundir.jsonable(RCNMPConfig(train_stop_tolerance=None).flat())
+    job = Job(ENV, "rcnmp", 0, 40, "unused", settings=flat)
+    recorded = json.loads(json.dumps(job.identity()))
+    del recorded["settings"]["train_stop_tolerance"]
+    assert same_job(recorded, job)
+    now = Job(ENV, "rcnmp", 0, 40, "unused", settings={**flat, "train_stop_tolerance": 0.02})
+    assert not same_job(recorded, now)
+
+
 def test_an_unfinished_run_lacking_a_setting_is_run_again_not_resumed(tmp_path: Path) -> None:
     job = _jobs(tmp_path)[0]  # CMA-ES
     first = run_sweep([job])[0]

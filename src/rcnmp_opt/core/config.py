@@ -313,6 +313,9 @@ class BaseConfig:
     """Preset name -> flat overrides of the defaults (see :meth:`preset`)."""
     family_presets: ClassVar[dict[str, str]] = {}
     """Task family (an environment's ``task_family``) -> the preset ``from_env`` picks."""
+    before_added: ClassVar[dict[str, Any]] = {}
+    """Flat name -> the value that behaves as the code did before the setting existed, for a
+    setting whose default is not that (a run recorded without it is read with this value)."""
 
     def __post_init__(self) -> None:
         check_positive_int(self, "population_size")

@@ -128,7 +128,7 @@ class TrainingSettings(SettingsGroup):
     """Adam steps after every generation from ``late_generation`` on (None: ``steps``)."""
     late_generation: int = 5
     """The first generation whose training uses ``steps_late`` (0-based; paper: 5)."""
-    stop_tolerance: float | None = None
+    stop_tolerance: float | None = 0.02
     """Stop a warm-started training once its loss falls by less than this share (None: never)."""
     reward_condition: Literal["value", "rank"] = "rank"
     """The network's reward input: the reward mapped onto [0, 1] ("value", paper) or its rank."""
@@ -326,7 +326,7 @@ class RCNMPConfig(BaseConfig):
     instead of trajectory units, so the same settings suit a task in metres and one in
     millimetres (``docs/method.md``)."""
 
-    population_size: int = 40
+    population_size: int = 20
     """Candidates per generation: decoded samples plus crossover children (paper: 20 + 20)."""
     elite_count: int = 5
     """Size of the buffer's elite: entries at least the elite_count-th best reward."""
@@ -404,6 +404,8 @@ _GROUPS = {
 
 
 _PAPER: dict[str, Any] = dict(
+    population_size=40,
+    train_stop_tolerance=None,
     beta=0.01,
     decoder_basis=0,
     reward_features=0,
@@ -465,6 +467,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "crossover_mutation": 0.2,
         "initial_noise": 0.3,
         "initial_knots": 8,
+        "train_stop_tolerance": None,
     },
     "via_points_paper": {**_PAPER, **_VIA_POINTS},
 }
@@ -502,4 +505,5 @@ single-sample steps ("literal", hours a run on a CPU)."""
 """Preset name -> flat overrides of the defaults (``docs/method.md`` says why each differs)."""
 
 RCNMPConfig.presets = PRESETS
+RCNMPConfig.before_added = {"train_stop_tolerance": None}  # added off, then made the default
 RCNMPConfig.family_presets = {"via_points": "via_points"}

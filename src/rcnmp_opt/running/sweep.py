@@ -209,10 +209,18 @@ def _config_class(job: Job) -> Any:
     return get_algorithm(job.algo).config_class
 
 
+def _as_before_added(job: Job) -> Any:
+    """The job's config class at its defaults but for the settings whose default differs from
+    the code before they existed (``before_added``): what a run recorded without them ran."""
+    cls = _config_class(job)
+    return cls(**cls.before_added)
+
+
 def same_job(recorded: Any, job: Job) -> bool:
     """Whether a run folder's ``job.json`` job is ``job``: equal, or equal but for settings
-    ``job`` names that the recorded one lacks, each at its config default (a setting added to
-    the config since the run was made, which a job listing every setting now names)."""
+    ``job`` names that the recorded one lacks, each at the value that behaves as the code did
+    before it existed (a setting added to the config since the run was made, which a job
+    listing every setting now names)."""
     now = job.identity()
     if recorded == now:
         return True
@@ -221,7 +229,7 @@ def same_job(recorded: Any, job: Job) -> bool:
     rest = {k: v for k, v in recorded.items() if k != "settings"}
     if rest != {k: v for k, v in now.items() if k != "settings"}:
         return False
-    defaults = rundir.jsonable(_config_class(job)().flat())
+    defaults = rundir.jsonable(_as_before_added(job).flat())
     return _same_but_added(recorded["settings"], now["settings"], defaults)
 
 
@@ -229,11 +237,12 @@ def same_settings(stored: Any, job: Job) -> bool:
     """Whether a run's ``config.json`` settings are the ones ``job`` resolves to now.
 
     A setting the stored ones lack was added to the config after the run was made; it matches
-    when the job leaves it at the config's default (a new field's default keeps the behaviour
-    the run had), so that an upgrade does not make every finished run stale."""
+    when the job sets it to the value that behaves as the code did before it existed (its
+    default, or its ``before_added`` value where the default has since changed), so that an
+    upgrade does not make every finished run stale."""
     if not isinstance(stored, dict):
         return False
-    defaults = rundir.jsonable(_config_class(job)().to_dict())
+    defaults = rundir.jsonable(_as_before_added(job).to_dict())
     return _same_but_added(stored, resolved_settings(job), defaults)
 
 
