@@ -19,7 +19,7 @@ import shlex
 import shutil
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -145,6 +145,16 @@ def slug(name: str) -> str:
 
 
 # ------------------------------------------------------------------------------- text
+
+
+def names_in(text: str, known: Iterable[str], what: str) -> list[str]:
+    """The comma-separated names of ``text``, each one of ``known``, else ``SystemExit`` naming
+    the unknown ones (``what``: "families", "variants")."""
+    names, choices = [x for x in text.split(",") if x], list(known)
+    unknown = [x for x in names if x not in choices]
+    if unknown:
+        raise SystemExit(f"unknown {what}: {unknown}; known: {', '.join(choices)}")
+    return names
 
 
 def command_line(script: str | None = None, argv: Sequence[str] | None = None) -> str:

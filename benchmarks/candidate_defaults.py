@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _common import Job, command_line, machine_line, run_jobs, standard_error
+from _common import Job, command_line, machine_line, names_in, run_jobs, standard_error
 from protocol import FAMILIES, _describe, _job, _tag, _verdict, action_range, resolve
 
 from rcnmp_opt.running.rundir import load_run
@@ -96,10 +96,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", default="benchmarks/results/protocol", help="the protocol's folder")
     p.add_argument("--results", default="benchmarks/results/candidates")
     args = p.parse_args(argv)
-    families = [x for x in args.families.split(",") if x]
-    unknown = [x for x in families if x not in FAMILIES]
-    if unknown:
-        raise SystemExit(f"unknown families: {unknown}; known: {', '.join(FAMILIES)}")
+    families = names_in(args.families, FAMILIES, "families")
     relative = parse_settings(args.set)
     chosen, jobs = plan(families, relative, Path(args.out))
     print(f"{len(jobs)} runs on the tuning split of {len(families)} families", flush=True)

@@ -46,6 +46,7 @@ from _common import (
     command_line,
     figure,
     machine_line,
+    names_in,
     plot_band,
     run_jobs,
     save_png,
@@ -355,10 +356,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--keep", action="store_true", help="reuse runs made by other package code")
     p.add_argument("--out", default="benchmarks/results/original_budget")
     args = p.parse_args(argv)
-    variants = [v for v in args.variants.split(",") if v]
-    unknown = [v for v in variants if v not in VARIANTS]
-    if unknown:
-        raise SystemExit(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
+    variants = names_in(args.variants, VARIANTS, "variants")
     ivc_jobs, ivb_jobs = _jobs(args, variants)
     again_jobs = _reseeded(args)
     start = time.perf_counter()
