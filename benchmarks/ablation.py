@@ -1,4 +1,4 @@
-"""Ablation of RC-NMP+ (issue 8): each change on and off, beside CMA-ES on the same seeds.
+"""Ablation of RC-NMP+: each change on and off, beside CMA-ES on the same seeds.
 
 Variants: CMA-ES (``rcnmp_opt.baselines.CMAES``, default settings), the published method
 (``RCNMPConfig.paper()`` / ``via_points_paper()``), the default (``bottle()`` / ``via_points()``)
@@ -221,7 +221,7 @@ def summarize(
 
 def markdown(table: list[dict[str, Any]], command: str) -> str:
     lines = [
-        "# RC-NMP+ ablation (issue 8)",
+        "# RC-NMP+ ablation",
         "",
         f"Command: `{command}`  ",
         f"Machine: {platform.machine()}, {platform.python_version()}; budgets: bottle "

@@ -4,7 +4,8 @@ physics rate, so that the controller's overhead shows as a ratio.
     .venv/bin/python benchmarks/bench_envs.py [--population 2000] [--episodes 40]
 
 Pin to one core for the UR10 figures as the target is stated: ``taskset -c 0 ...``.
-Targets (issue 3): Bottle2D 2,000 rollouts/s or more; UR10 20 episodes/s or more on one core.
+Targets (docs/benchmarks.md): Bottle2D 2,000 rollouts/s or more; UR10 20 episodes/s or more on
+one core.
 """
 
 from __future__ import annotations

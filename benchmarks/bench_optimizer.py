@@ -12,8 +12,8 @@ training loss (the model must still fit).
 the default configuration is timed too, alternating generation by generation on the same
 machine, so the two medians and their ratio come from one run.
 
-Targets: a median of 1.0 s or less per generation on 2 CPU cores (issue 2), now 0.3 s
-(issue 15, without losing the fit: compare the final NLL with the defaults').
+Target (docs/benchmarks.md): a median of 0.3 s or less per generation of 40 on 2 CPU cores
+(1.0 s before), without losing the fit: compare the final NLL with the defaults'.
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ def main() -> None:
     if ref is not None:
         r = ref.last_loss
         print(f"defaults' final training loss: {r['loss']:.3f} (NLL per point {r['nll']:.3f})")
-    print(f"target 0.3 s (issue 15; 1.0 s before): {'met' if med <= 0.3 else 'MISSED'}")
+    print(f"target 0.3 s (1.0 s before): {'met' if med <= 0.3 else 'MISSED'}")
 
 
 if __name__ == "__main__":

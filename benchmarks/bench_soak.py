@@ -1,7 +1,8 @@
 """Memory soak: RC-NMP for 1,000 short generations on a cheap objective.
 
 Prints the process's peak resident memory after 100 and after 1,000 generations; with a bounded
-replay buffer and no growing histories the two stay within 10 % of each other (issue 7 target).
+replay buffer and no growing histories the two stay within 10 % of each other (the target in
+docs/benchmarks.md).
 
     .venv/bin/python benchmarks/bench_soak.py [--generations 1000] [--algo rcnmp]
 """

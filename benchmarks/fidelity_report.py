@@ -1,4 +1,4 @@
-"""Conditional fidelity of RC-NMP runs after their first success (issue 8), per generation.
+"""Conditional fidelity of RC-NMP runs after their first success, per generation.
 
 Reads the ``fidelity`` column that :func:`rcnmp_opt.running.runner.optimize` logs for RC-NMP runs
 (one entry per reward quantile, measured by :func:`rcnmp_opt.rcnmp.diagnostics.conditional_fidelity`
@@ -171,7 +171,7 @@ def _describe(run: dict[str, Any]) -> str:
 
 def variants_table(pairs: list[tuple[str, Path]], command: str) -> str:
     lines = [
-        "# Conditional fidelity after the first success, per ablation variant (issue 8)",
+        "# Conditional fidelity after the first success, per ablation variant",
         "",
         f"Command: `{command}`",
         "",
@@ -234,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     later = np.array([r["distance_cm"] for r in records if r["after_first"] > 0])
     n_runs = len({r["run"] for r in records})
     lines = [
-        "# Conditional fidelity after the first success (issue 8)",
+        "# Conditional fidelity after the first success",
         "",
         f"Command: `{command}` (runs: `{root}`, {n_runs} runs with a success)",
         "",

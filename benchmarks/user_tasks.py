@@ -47,6 +47,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "rcnmp-range": RANGE,
     "rcnmp-refine": {"refine_fraction": 0.25},
     "rcnmp-range-refine": {**RANGE, "refine_fraction": 0.25},
+    "rcnmp-cma": {"refine_fraction": 0.25, "refine_search": "cma"},
+    "rcnmp-range-cma": {**RANGE, "refine_fraction": 0.25, "refine_search": "cma"},
 }
 
 

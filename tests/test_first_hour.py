@@ -1,4 +1,4 @@
-"""A user's own task from the first hour (issue 17): module ids everywhere, plots of any task,
+"""A user's own task from the first hour: module ids everywhere, plots of any task,
 safe folder names, the examples, and the fidelity panel explained."""
 
 from __future__ import annotations

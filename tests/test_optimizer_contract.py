@@ -7,6 +7,7 @@ candidates pending), every documented misuse error, and that no global random st
 
 from __future__ import annotations
 
+import copy
 import random
 
 import numpy as np
@@ -207,3 +208,21 @@ def test_late_tells_are_accepted_without_starting_a_generation(name: str) -> Non
     assert opt.generation == 3 and opt.evaluations == 24 and opt.pending == []
     run(opt, 1)
     assert opt.generation == 4 and opt.evaluations == 32
+
+
+def test_a_state_dict_is_a_snapshot_that_the_optimizer_going_on_leaves_alone(name: str) -> None:
+    original = make(name, 5)
+    run(original, 2)
+    state = original.state_dict()
+    frozen = copy.deepcopy(state)
+    fork = make(name, 9)
+    fork.load_state_dict(state)
+    run(original, 2)  # neither the state it gave nor the fork made from it may change
+    later, reference = make(name, 1), make(name, 1)
+    later.load_state_dict(state)
+    reference.load_state_dict(frozen)
+    for opt in (later, reference, fork):
+        run(opt, 1)
+    expected = asked(reference)
+    np.testing.assert_array_equal(asked(later), expected)
+    np.testing.assert_array_equal(asked(fork), expected)

@@ -110,6 +110,8 @@ def test_new_fields_are_validated() -> None:
         dict(replay_keep_elite=-1),
         dict(elite_latent_scale=-0.1),
         dict(refine_fraction=1.5),
+        dict(refine_search="trust_region"),
+        dict(refine_patience=-1),
         dict(normalize_trajectories="median"),
         dict(decoder_basis=1),
         dict(decoder_basis=-2),
@@ -239,18 +241,97 @@ def test_refinement_candidates_mutate_the_best_with_their_own_step_size() -> Non
     # Only the local candidates beat the best: the model's rule narrows, the local one widens
     # (capped at sigma), judged on their own candidates.
     rewards = [1e6 if c.origin == "best+mutation" else -1e6 for c in cands]
-    opt.step_size.sigma = opt.refine_step.sigma = 0.05
+    opt.step_size.sigma = opt.refinement.step.sigma = 0.05
     opt.tell(cands, rewards)
-    assert opt.step_size.success_rate == 0.0 and opt.refine_step.success_rate == 1.0
-    assert opt.step_size.sigma < 0.05 < opt.refine_step.sigma == pytest.approx(0.05 * np.exp(0.5))
+    assert opt.step_size.success_rate == 0.0 and opt.refinement.step.success_rate == 1.0
+    assert (
+        opt.step_size.sigma < 0.05 < opt.refinement.step.sigma == pytest.approx(0.05 * np.exp(0.5))
+    )
     clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **opt.state_dict()["config"])
     clone.load_state_dict(opt.state_dict())
-    assert clone.refine_step.sigma == opt.refine_step.sigma
+    assert clone.refinement.step.sigma == opt.refinement.step.sigma
     # Off by default, and no refinement without mutation.
     assert all(c.origin != "best+mutation" for c in _told().ask())
     assert all(
         c.origin != "best+mutation" for c in _told(refine_fraction=0.5, mutation=False).ask()
     )
+
+
+def test_a_refinement_patience_waits_for_generations_without_a_new_best() -> None:
+    opt = _told(refine_fraction=0.25, refine_patience=2)
+
+    def local(cands: list) -> int:
+        return sum(c.origin == "best+mutation" for c in cands)
+
+    for stalled in (0, 1):  # no local search before two generations without a new best
+        cands = opt.ask()
+        assert opt.stalled == stalled and local(cands) == 0
+        opt.tell(cands, [-1e6] * len(cands))
+    cands = opt.ask()
+    assert opt.stalled == 2 and local(cands) == 3
+    clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **opt.state_dict()["config"])
+    clone.load_state_dict(opt.state_dict())
+    assert clone.stalled == 2
+    opt.tell(cands, [1e6 if c is cands[0] else -1e6 for c in cands])  # a new best
+    assert opt.stalled == 0 and local(opt.ask()) == 0
+
+
+def test_cma_refinement_searches_offsets_around_the_best_and_restarts_at_the_models() -> None:
+    from rcnmp_opt.core.basis import RBFBasis
+    from rcnmp_opt.rcnmp.refine import CMA_BASIS
+
+    opt = _told(refine_fraction=0.5, refine_search="cma", mutation_sigma=0.1)
+    best = opt.buffer.trajectories[opt.buffer.best_index()].copy()
+    cands = opt.ask()
+    local = [c for c in cands if c.origin == "best+mutation"]
+    assert len(local) == 6 and opt.refinement.restarts == 1
+    # Each is the best plus a radial-basis offset (the CMA-ES's space), of about sigma 0.1.
+    basis = RBFBasis(T, CMA_BASIS)
+    for c in local:
+        offset = c.trajectory - best
+        fit = basis.offsets(basis.fit(c.trajectory, best), 1)
+        assert np.allclose(fit, offset, atol=1e-9) and 0.01 < np.abs(offset).max() < 1.0
+    # The local search's own improvement moves it on without a restart ...
+    rewards = [1e6 if c is local[0] else -1e6 for c in cands]
+    opt.tell(cands, rewards)
+    assert opt.refinement.known == 1e6
+    cands = opt.ask()
+    assert opt.refinement.restarts == 1
+    # ... and a better trajectory of the model's restarts it there, its step size kept.
+    model = next(c for c in cands if c.origin != "best+mutation")
+    opt.tell(cands, [2e6 if c is model else -1e6 for c in cands])
+    sigma = opt.refinement.sigma
+    cands = opt.ask()
+    assert opt.refinement.restarts == 2 and opt.refinement.sigma == pytest.approx(sigma)
+    restart = np.stack([c.trajectory for c in cands if c.origin == "best+mutation"])
+    assert np.abs(restart - model.trajectory).max() < np.abs(restart - local[0].trajectory).max()
+    # A checkpoint with the local candidates pending continues exactly.
+    clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **opt.state_dict()["config"])
+    clone.load_state_dict(opt.state_dict())
+    assert clone.refinement.asked == opt.refinement.asked
+    rewards = [-float(np.abs(c.trajectory).mean()) for c in cands]
+    opt.tell(cands, rewards)
+    clone.tell([c.id for c in cands], rewards)
+    for a, b in zip(opt.ask(), clone.ask(), strict=True):
+        assert a.origin == b.origin and np.array_equal(a.trajectory, b.trajectory)
+
+
+def test_cma_refinement_works_in_units_so_a_rescaled_task_gets_the_same_steps() -> None:
+    rng = np.random.default_rng(3)
+    target = rng.normal(size=(T, 2))
+
+    def run(scale: float) -> np.ndarray:
+        opt = RCNMPOptimizer(
+            np.zeros((T, 2)), seed=1, bounds=(-3 * scale, 3 * scale), units="action_range",
+            population_size=8, train_steps=5, train_steps_first=5, refine_fraction=0.5,
+            refine_search="cma", **TINY,
+        )  # fmt: skip
+        for _ in range(3):
+            cands = opt.ask()
+            opt.tell(cands, [-float(((c.trajectory / scale - target) ** 2).sum()) for c in cands])
+        return np.stack([c.trajectory for c in opt.ask() if c.origin == "best+mutation"]) / scale
+
+    assert np.allclose(run(1.0), run(1000.0), atol=1e-6)
 
 
 def test_elite_archive_keeps_the_best_entries_the_paper_buffer_forgets() -> None:

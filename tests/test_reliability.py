@@ -1,4 +1,4 @@
-"""Reliability (issue 16) and ask/tell misuse (issue 17): damaged or shared run folders, hung and
+"""Reliability and ask/tell misuse: damaged or shared run folders, hung and
 faulty rollouts, orphaned workers, checkpoint memory bombs, atomic state loading, file modes.
 
 The slow tests start worker processes (or Ray) and wait for timeouts; ``-m slow`` runs them.

@@ -156,8 +156,8 @@ def test_a_setting_whose_default_changed_after_it_was_added_matches_its_old_beha
     from rcnmp_opt.rcnmp.config import RCNMPConfig
     from rcnmp_opt.running.sweep import resolved_settings, same_job, same_settings
 
-    # train_stop_tolerance was added as None (no early stop), then the default became 0.02: a
-    # run recorded without it trained every step, so only a job asking for None is that run.
+    # train_stop_tolerance was added as None (no early stop), then the default became a number:
+    # a run recorded without it trained every step, so only a job asking for None is that run.
     assert RCNMPConfig().training.stop_tolerance is not None
     assert RCNMPConfig.before_added["train_stop_tolerance"] is None
     off = Job(ENV, "rcnmp", 0, 40, "unused", settings={"train_stop_tolerance": None})

@@ -26,6 +26,7 @@ and leaves the optimizer as it was.
 from __future__ import annotations
 
 import abc
+import copy
 import math
 import os
 import warnings
@@ -516,7 +517,10 @@ class BaseOptimizer(abc.ABC):
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue exactly: plain Python values, numpy arrays, tensors."""
+        """Everything needed to continue exactly: plain Python values, numpy arrays, tensors.
+
+        A snapshot: the algorithm's part is copied (network weights and optimizer moments
+        included), so the optimizer going on leaves it as it was."""
         return {
             "format": checkpoint.FORMAT,
             "package_version": checkpoint.package_version(),
@@ -539,7 +543,7 @@ class BaseOptimizer(abc.ABC):
             "best_trajectory": self._best_trajectory,
             "rng": self.rng.bit_generator.state,
             "torch_rng": None if self._torch_rng is None else self._torch_rng.get_state(),
-            "algo": self._algo_state(),
+            "algo": copy.deepcopy(self._algo_state()),
             "owner": self._owner,
         }
 
@@ -565,8 +569,10 @@ class BaseOptimizer(abc.ABC):
 
     @classmethod
     def _restored(cls, state: dict[str, Any], where: Any = None) -> BaseOptimizer:
-        """A new optimizer of this class made from ``state`` (see :meth:`load_state_dict`)."""
+        """A new optimizer of this class made from ``state`` (see :meth:`load_state_dict`); it
+        holds copies of the state's arrays and tensors, never the state's own."""
         try:
+            state = {**state, "algo": copy.deepcopy(state["algo"])}
             settings = state["config"]
             if not isinstance(settings, Mapping):
                 raise TypeError(f"config is a {type(settings).__name__}, not a dict")

@@ -36,6 +36,7 @@ from rcnmp_opt.core.config import (
     check_positive_int,
     config,
 )
+from rcnmp_opt.rcnmp.refine import REFINEMENTS
 from rcnmp_opt.rcnmp.strategies import (
     LATENT_SAMPLERS,
     NORMALIZATIONS,
@@ -192,7 +193,11 @@ class PopulationSettings(SettingsGroup):
     crossover_range: tuple[float, float] = (0.05, 0.75)
     """Cut time drawn uniformly in this range of normalized time (paper: [10, 150) of 200)."""
     refine_fraction: float = 0.0
-    """Share that is the best trajectory so far plus its own 1/5th-rule noise (RC-NMP+ option)."""
+    """Share that is a local search around the best so far, beside the model (RC-NMP+ option)."""
+    refine_search: Literal["one_fifth", "cma"] = "one_fifth"
+    """The local search: the best plus its own 1/5th-rule noise, or CMA-ES on RBF offsets."""
+    refine_patience: int | None = None
+    """Run the local search only after this many generations without a new best (None: always)."""
 
     def __post_init__(self) -> None:
         check_choice(self, "latents", LATENT_SAMPLERS)
@@ -203,6 +208,8 @@ class PopulationSettings(SettingsGroup):
             raise ValueError(f"crossover must be True or False, got {self.crossover!r}")
         check_fraction(self, "crossover_fraction")
         check_fraction(self, "refine_fraction")
+        check_choice(self, "refine_search", REFINEMENTS)
+        check_int(self, "refine_patience", 0, optional=True)
         try:
             lo, hi = (float(x) for x in self.crossover_range)
         except (TypeError, ValueError):

@@ -59,6 +59,8 @@ class TrainingBatch(NamedTuple):
         reward: shape (B, 1), normalized reward of each sample's trajectory.
         target_t: shape (B, n_target, 1), target times.
         target_y: shape (B, n_target, d), target values.
+        target_index: shape (B, n_target), the target times' indices in the grid of ``T``
+            evenly spaced times on [0, 1] they were drawn from, or None (times off the grid).
     """
 
     obs_t: torch.Tensor
@@ -67,6 +69,20 @@ class TrainingBatch(NamedTuple):
     reward: torch.Tensor
     target_t: torch.Tensor
     target_y: torch.Tensor
+    target_index: torch.Tensor | None = None
+
+    def to(self, device: torch.device) -> TrainingBatch:
+        """The batch on ``device``."""
+        index = self.target_index
+        return TrainingBatch(
+            self.obs_t.to(device),
+            self.obs_y.to(device),
+            self.obs_mask.to(device),
+            self.reward.to(device),
+            self.target_t.to(device),
+            self.target_y.to(device),
+            None if index is None else index.to(device),
+        )
 
 
 class RCNMP(nn.Module):
@@ -133,6 +149,7 @@ class RCNMP(nn.Module):
         self.decoder = nn.Sequential(
             _mlp([dec_in, *decoder_layers]), nn.Linear(decoder_layers[-1], dec_out)
         )
+        self._grid_bases: dict[tuple[int, str, torch.dtype], torch.Tensor] = {}
 
     def _time(self, t: torch.Tensor) -> torch.Tensor:
         """Time input (..., 1) -> (..., 1 + time_features): ``t`` and its Gaussian bumps."""
@@ -146,6 +163,16 @@ class RCNMP(nn.Module):
         """Decoder bumps of times ``t`` (...,) -> (..., decoder_basis), each row summing to 1."""
         phi = _bumps(t[..., None], self.decoder_basis)
         return phi / phi.sum(-1, keepdim=True)
+
+    def grid_basis(self, horizon: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+        """:meth:`basis` of ``horizon`` evenly spaced times on [0, 1], shape (horizon, K),
+        computed once per horizon, device and dtype (training looks its targets up in it)."""
+        key = (horizon, str(device), dtype)
+        if key not in self._grid_bases:
+            with torch.no_grad():
+                grid = torch.linspace(0.0, 1.0, horizon, device=device, dtype=dtype)
+                self._grid_bases[key] = self.basis(grid)
+        return self._grid_bases[key]
 
     def encode(
         self,
@@ -170,7 +197,11 @@ class RCNMP(nn.Module):
         return self.mean_head(h), self.logvar_head(h)
 
     def decode(
-        self, z: torch.Tensor, t: torch.Tensor, reward: torch.Tensor
+        self,
+        z: torch.Tensor,
+        t: torch.Tensor,
+        reward: torch.Tensor,
+        phi: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and std of ``y_t``, each of shape (B, n_t, d).
 
@@ -178,13 +209,14 @@ class RCNMP(nn.Module):
             z: (B, L), one latent per sample, or (B, n_t, L), one per time point (crossover).
             t: (n_t,) times shared by the batch, or (B, n_t, 1).
             reward: (B, 1) normalized reward condition.
+            phi: (B, n_t, K), the basis decoder's bumps of ``t`` when already known.
         """
         B = z.shape[0]
         if t.ndim == 1:
             t = t[None, :, None].expand(B, -1, -1)
         n_t = t.shape[1]
         if self.decoder_basis:
-            return self._decode_basis(z, t, reward)
+            return self._decode_basis(z, self.basis(t[..., 0]) if phi is None else phi, reward)
         if z.ndim == 2:
             z = z[:, None, :].expand(-1, n_t, -1)
         r = self._reward(reward)[:, None, :].expand(-1, n_t, -1)
@@ -193,10 +225,9 @@ class RCNMP(nn.Module):
         return mean, F.softplus(raw_std) + self.std_floor
 
     def _decode_basis(
-        self, z: torch.Tensor, t: torch.Tensor, reward: torch.Tensor
+        self, z: torch.Tensor, phi: torch.Tensor, reward: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        phi = self.basis(t[..., 0])  # (B, n_t, K)
-        B, n_t, K = phi.shape
+        B, n_t, K = phi.shape  # phi: the bumps of the target times
         reward = self._reward(reward)
         if z.ndim == 2:  # one decoder pass per sample, shared by its time points
             w = self.decoder(torch.cat([z, reward], dim=-1)).view(B, 2 * self.dim, K)
@@ -209,13 +240,22 @@ class RCNMP(nn.Module):
         return mean, F.softplus(raw_std) + self.std_floor
 
     def loss(
-        self, batch: TrainingBatch, beta: float, generator: torch.Generator | None = None
+        self,
+        batch: TrainingBatch,
+        beta: float,
+        generator: torch.Generator | None = None,
+        horizon: int | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Total loss, mean NLL per target point and mean KL, all scalars (paper eq. 2)."""
+        """Total loss, mean NLL per target point and mean KL, all scalars (paper eq. 2).
+        ``horizon``: the grid's length ``T`` of ``batch.target_index`` (the basis decoder then
+        looks its bumps up instead of computing them; the values are the same)."""
         mu, logvar = self.encode(batch.obs_t, batch.obs_y, batch.reward, batch.obs_mask)
         eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
         z = mu + torch.exp(0.5 * logvar) * eps  # reparameterization
-        mean, std = self.decode(z, batch.target_t, batch.reward)
+        phi = None
+        if self.decoder_basis and horizon is not None and batch.target_index is not None:
+            phi = self.grid_basis(horizon, mu.device, mu.dtype)[batch.target_index]
+        mean, std = self.decode(z, batch.target_t, batch.reward, phi)
         nll = 0.5 * (((batch.target_y - mean) / std) ** 2) + torch.log(std) + _HALF_LOG_2PI
         nll = nll.sum(-1).mean(-1)  # (B,): per target point, summed over dimensions
         kl = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).sum(-1)  # KL(q || N(0, I))
@@ -297,4 +337,5 @@ def sample_batch(
         reward=rewards[idx][:, None],
         target_t=times[tgt_idx][..., None],
         target_y=traj[rows, tgt_idx],
+        target_index=tgt_idx,
     )

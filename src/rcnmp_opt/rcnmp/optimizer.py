@@ -39,13 +39,13 @@ from rcnmp_opt.core.torch_safety import avoid_llvm_clash
 from rcnmp_opt.rcnmp.config import RCNMPConfig
 from rcnmp_opt.rcnmp.model import RCNMP, init_weights, sample_batch
 from rcnmp_opt.rcnmp.operators import crossover_latents, draw_cuts, smooth_noise
+from rcnmp_opt.rcnmp.refine import REFINEMENTS
 from rcnmp_opt.rcnmp.replay import ReplayBuffer
 from rcnmp_opt.rcnmp.strategies import (
     LATENT_SAMPLERS,
     REWARD_CONDITIONS,
     STEP_SIZES,
     Normalizer,
-    OneFifthRule,
     unit_scale,
 )
 
@@ -142,10 +142,11 @@ class RCNMPOptimizer(BaseOptimizer):
         self.reward_condition = REWARD_CONDITIONS[c.training.reward_condition]
         self.latent_sampler = LATENT_SAMPLERS[c.population.latents](c.population)
         self.step_size = STEP_SIZES[c.mutation.adaptation](c.mutation)
-        self.refine_step = OneFifthRule(c.mutation)
-        """The step size of the refinement candidates (``population.refine_fraction``): a
-        success is a candidate better than the best so far, as in a (1+lambda) evolution
-        strategy."""
+        self.refinement = REFINEMENTS[c.population.refine_search](self)
+        """The local search of the refinement candidates (``population.refine_fraction``,
+        ``population.refine_search``; :mod:`rcnmp_opt.rcnmp.refine`)."""
+        self.stalled = 0
+        """Generations told since the buffer's best last improved (``refine_patience``)."""
         self.trained_steps = 0
         """Adam steps taken so far."""
         self.last_train_steps = 0
@@ -170,7 +171,10 @@ class RCNMPOptimizer(BaseOptimizer):
             return self._initial_population(n)
         c = self.config
         p = c.population
-        n_refine = round(n * p.refine_fraction) if c.mutation.enabled else 0
+        refine = c.mutation.enabled and (
+            p.refine_patience is None or self.stalled >= p.refine_patience
+        )
+        n_refine = round(n * p.refine_fraction) if refine else 0
         n_model = n - n_refine
         n_cross = (
             int(n_model * p.crossover_fraction) // 2 * 2 if p.crossover and n_model >= 2 else 0
@@ -185,12 +189,12 @@ class RCNMPOptimizer(BaseOptimizer):
         if c.mutation.enabled:  # 4. mutation
             sigma = np.full(len(trajs), self.current_mutation_scale())
             sigma[n_sample:] *= c.mutation.crossover_scale
-            trajs = trajs + self._noise(len(trajs), sigma)
+            trajs = trajs + self.noise(len(trajs), sigma)
             origins = [o + "+mutation" for o in origins]
-        if n_refine:  # local search around the best so far, with its own step size
-            best = self.buffer.trajectories[self.buffer.best_index()]
-            local = best + self._noise(n_refine, self.refine_step.scale(self.generation))
-            trajs = np.concatenate([trajs, local])
+        if n_refine:  # local search around the best so far, beside the model
+            first = self._next_id + len(trajs)  # ask() numbers the proposals in order
+            ids = range(first, first + n_refine)
+            trajs = np.concatenate([trajs, self.refinement.propose(self, n_refine, ids)])
             origins += [REFINE_ORIGIN] * n_refine
         return [Proposal(t, o) for t, o in zip(trajs, origins, strict=True)]
 
@@ -204,7 +208,7 @@ class RCNMPOptimizer(BaseOptimizer):
         props = [Proposal(init[i], "init") for i in range(k)]
         if n > k:
             base = init[np.arange(n - k) % len(init)]
-            noisy = base + self._noise(n - k, sigma, m.initial_knots)
+            noisy = base + self.noise(n - k, sigma, m.initial_knots)
             props += [Proposal(t, "init+mutation") for t in noisy]
         return props
 
@@ -218,7 +222,8 @@ class RCNMPOptimizer(BaseOptimizer):
         cuts = draw_cuts(self.rng, m, lo, max(hi, lo + 1))
         return self.decode(crossover_latents(z[:m], z[m:], cuts, self.horizon))  # (2m, T, L)
 
-    def _noise(self, n: int, sigma: float | np.ndarray, n_knots: int | None = None) -> np.ndarray:
+    def noise(self, n: int, sigma: float | np.ndarray, n_knots: int | None = None) -> np.ndarray:
+        """Smoothed noise (n, T, d) of the mutation's spline, ``sigma`` in ``units``."""
         m = self.config.mutation
         knots = m.knots if n_knots is None else n_knots
         noise = smooth_noise(
@@ -246,7 +251,12 @@ class RCNMPOptimizer(BaseOptimizer):
         or per-time latents (n, T, L) at the normalized ``reward`` condition (1.0: the best)."""
         with torch.no_grad():
             cond = torch.full((len(z), 1), float(reward), device=self.device)
-            mean, _ = self.model.decode(z.to(self.device), self.times.to(self.device), cond)
+            phi = None
+            if self.model.decoder_basis:  # the bumps of the time grid, computed once
+                basis = self.model.grid_basis(self.horizon, self.device, torch.float32)
+                phi = basis.expand(len(z), -1, -1)
+            times = self.times.to(self.device)
+            mean, _ = self.model.decode(z.to(self.device), times, cond, phi)
         return self.normalizer.inverse(mean)
 
     def encode_entries(
@@ -314,12 +324,14 @@ class RCNMPOptimizer(BaseOptimizer):
         threshold = self.buffer.rewards[self.elite_indices()[-1]] if len(self.buffer) else None
         best = float(self.buffer.rewards.max()) if len(self.buffer) else None
         self._store(batch)  # 6. buffer
+        improved = best is None or (len(self.buffer) > 0 and self.buffer.rewards.max() > best)
+        self.stalled = 0 if improved else self.stalled + 1
         model = [e.reward for e in batch if e.candidate.origin != REFINE_ORIGIN]
-        local = [e.reward for e in batch if e.candidate.origin == REFINE_ORIGIN]
+        local = [e for e in batch if e.candidate.origin == REFINE_ORIGIN]
         if threshold is not None and model:  # 7. adapt (failed rollouts are -inf: no success)
             self.step_size.adapt(np.array(model), float(threshold))
         if best is not None and local:
-            self.refine_step.adapt(np.array(local), best)
+            self.refinement.learn(self, local, best)
         if len(self.buffer) == 0:
             return
         t = self.config.training
@@ -363,8 +375,7 @@ class RCNMPOptimizer(BaseOptimizer):
             b = sample_batch(
                 trajs, rewards, t.batch_size, t.obs_max, t.n_targets, self.torch_rng, weights=w
             )
-            b = type(b)(*(x.to(self.device) for x in b))
-            total, nll, kl = self.model.loss(b, t.beta, noise)
+            total, nll, kl = self.model.loss(b.to(self.device), t.beta, noise, self.horizon)
             self._adam.zero_grad(set_to_none=True)
             total.backward()
             self._adam.step()
@@ -392,7 +403,8 @@ class RCNMPOptimizer(BaseOptimizer):
             "trained_steps": self.trained_steps,
             "last_loss": self.last_loss,
             **self.step_size.state_dict(),
-            **{f"refine_{k}": v for k, v in self.refine_step.state_dict().items()},
+            **self.refinement.state_dict(),
+            "stalled": self.stalled,
         }
 
     def _load_algo_state(self, state: dict[str, Any]) -> None:
@@ -421,10 +433,8 @@ class RCNMPOptimizer(BaseOptimizer):
         self.trained_steps = int(state["trained_steps"])
         self.last_loss = dict(state["last_loss"])
         self.step_size.load_state_dict(state)
-        prefix = "refine_"
-        self.refine_step.load_state_dict(
-            {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
-        )
+        self.refinement.load_state_dict(state)
+        self.stalled = int(state.get("stalled", 0))
 
 
 def _device(name: str) -> torch.device:
