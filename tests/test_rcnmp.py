@@ -134,7 +134,7 @@ def test_replay_keeps_last_best_and_random_and_never_loses_the_best() -> None:
 def test_config_defaults_presets_and_validation() -> None:
     c = RCNMPConfig()
     assert (c.model.latent_dim, c.training.beta, c.population_size) == (16, 0.05, 20)
-    assert c.training.stop_tolerance == 0.02
+    assert c.training.stop_tolerance == 0.05
     assert RCNMPConfig.paper().population_size == 40  # the published 20 + 20, trained fully
     assert RCNMPConfig.paper().training.stop_tolerance is None
     assert RCNMPConfig.via_points().training.stop_tolerance is None

@@ -129,7 +129,7 @@ class TrainingSettings(SettingsGroup):
     """Adam steps after every generation from ``late_generation`` on (None: ``steps``)."""
     late_generation: int = 5
     """The first generation whose training uses ``steps_late`` (0-based; paper: 5)."""
-    stop_tolerance: float | None = 0.02
+    stop_tolerance: float | None = 0.05
     """Stop a warm-started training once its loss falls by less than this share (None: never)."""
     reward_condition: Literal["value", "rank"] = "rank"
     """The network's reward input: the reward mapped onto [0, 1] ("value", paper) or its rank."""
