@@ -112,6 +112,7 @@ def test_new_fields_are_validated() -> None:
         dict(refine_fraction=1.5),
         dict(refine_search="trust_region"),
         dict(refine_patience=-1),
+        dict(refine_start="later"),
         dict(normalize_trajectories="median"),
         dict(decoder_basis=1),
         dict(decoder_basis=-2),
@@ -274,6 +275,22 @@ def test_a_refinement_patience_waits_for_generations_without_a_new_best() -> Non
     assert clone.stalled == 2
     opt.tell(cands, [1e6 if c is cands[0] else -1e6 for c in cands])  # a new best
     assert opt.stalled == 0 and local(opt.ask()) == 0
+
+
+def test_a_refinement_started_by_success_waits_for_a_rollout_that_reports_one() -> None:
+    opt = _told(refine_fraction=0.25, refine_start="success")
+    cands = opt.ask()
+    assert not opt.succeeded and all(c.origin != "best+mutation" for c in cands)
+    infos = [{"success": False} for _ in cands]
+    opt.tell(cands, [-1.0] * len(cands), infos, failed=[i == 0 for i in range(len(cands))])
+    cands = opt.ask()
+    assert not opt.succeeded and all(c.origin != "best+mutation" for c in cands)
+    infos = [{"success": np.bool_(i == 3)} for i in range(len(cands))]  # numpy bools count
+    opt.tell(cands, [-1.0] * len(cands), infos)
+    assert opt.succeeded and sum(c.origin == "best+mutation" for c in opt.ask()) == 3
+    clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **opt.state_dict()["config"])
+    clone.load_state_dict(opt.state_dict())
+    assert clone.succeeded
 
 
 def test_cma_refinement_searches_offsets_around_the_best_and_restarts_at_the_models() -> None:

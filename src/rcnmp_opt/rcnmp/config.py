@@ -198,6 +198,8 @@ class PopulationSettings(SettingsGroup):
     """The local search: the best plus its own 1/5th-rule noise, or CMA-ES on RBF offsets."""
     refine_patience: int | None = None
     """Run the local search only after this many generations without a new best (None: always)."""
+    refine_start: Literal["now", "success"] = "now"
+    """Run the local search from the start, or once a told rollout's info reported success."""
 
     def __post_init__(self) -> None:
         check_choice(self, "latents", LATENT_SAMPLERS)
@@ -210,6 +212,8 @@ class PopulationSettings(SettingsGroup):
         check_fraction(self, "refine_fraction")
         check_choice(self, "refine_search", REFINEMENTS)
         check_int(self, "refine_patience", 0, optional=True)
+        if self.refine_start not in ("now", "success"):
+            raise ValueError(f"refine_start must be 'now' or 'success', got {self.refine_start!r}")
         try:
             lo, hi = (float(x) for x in self.crossover_range)
         except (TypeError, ValueError):

@@ -147,6 +147,8 @@ class RCNMPOptimizer(BaseOptimizer):
         ``population.refine_search``; :mod:`rcnmp_opt.rcnmp.refine`)."""
         self.stalled = 0
         """Generations told since the buffer's best last improved (``refine_patience``)."""
+        self.succeeded = False
+        """Whether a told rollout's info reported ``success`` (``refine_start="success"``)."""
         self.trained_steps = 0
         """Adam steps taken so far."""
         self.last_train_steps = 0
@@ -171,8 +173,10 @@ class RCNMPOptimizer(BaseOptimizer):
             return self._initial_population(n)
         c = self.config
         p = c.population
-        refine = c.mutation.enabled and (
-            p.refine_patience is None or self.stalled >= p.refine_patience
+        refine = (
+            c.mutation.enabled
+            and (p.refine_patience is None or self.stalled >= p.refine_patience)
+            and (p.refine_start == "now" or self.succeeded)
         )
         n_refine = round(n * p.refine_fraction) if refine else 0
         n_model = n - n_refine
@@ -326,6 +330,9 @@ class RCNMPOptimizer(BaseOptimizer):
         self._store(batch)  # 6. buffer
         improved = best is None or (len(self.buffer) > 0 and self.buffer.rewards.max() > best)
         self.stalled = 0 if improved else self.stalled + 1
+        self.succeeded = self.succeeded or any(
+            bool(e.info.get("success")) for e in batch if e.info and not e.failed
+        )
         model = [e.reward for e in batch if e.candidate.origin != REFINE_ORIGIN]
         local = [e for e in batch if e.candidate.origin == REFINE_ORIGIN]
         if threshold is not None and model:  # 7. adapt (failed rollouts are -inf: no success)
@@ -405,6 +412,7 @@ class RCNMPOptimizer(BaseOptimizer):
             **self.step_size.state_dict(),
             **self.refinement.state_dict(),
             "stalled": self.stalled,
+            "succeeded": self.succeeded,
         }
 
     def _load_algo_state(self, state: dict[str, Any]) -> None:
@@ -435,6 +443,7 @@ class RCNMPOptimizer(BaseOptimizer):
         self.step_size.load_state_dict(state)
         self.refinement.load_state_dict(state)
         self.stalled = int(state.get("stalled", 0))
+        self.succeeded = bool(state.get("succeeded", False))
 
 
 def _device(name: str) -> torch.device:
