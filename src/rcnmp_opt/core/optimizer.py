@@ -561,6 +561,8 @@ class BaseOptimizer(abc.ABC):
                 do not fit its config); the optimizer is left as it was.
         """
         checkpoint.check_compatible(state, self.algorithm, (self.horizon, self.dim))
+        if "algo" in state:  # the caller keeps its state: the optimizer holds copies
+            state = {**state, "algo": copy.deepcopy(state["algo"])}
         fresh = type(self)._restored(state)
         extra = {k: v for k, v in vars(self).items() if k not in vars(fresh)}  # a caller's own
         vars(self).clear()
@@ -569,10 +571,9 @@ class BaseOptimizer(abc.ABC):
 
     @classmethod
     def _restored(cls, state: dict[str, Any], where: Any = None) -> BaseOptimizer:
-        """A new optimizer of this class made from ``state`` (see :meth:`load_state_dict`); it
-        holds copies of the state's arrays and tensors, never the state's own."""
+        """A new optimizer of this class made from ``state`` (see :meth:`load_state_dict`), using
+        the state's arrays and tensors as they are (callers pass a state of their own)."""
         try:
-            state = {**state, "algo": copy.deepcopy(state["algo"])}
             settings = state["config"]
             if not isinstance(settings, Mapping):
                 raise TypeError(f"config is a {type(settings).__name__}, not a dict")

@@ -212,8 +212,7 @@ class PopulationSettings(SettingsGroup):
         check_fraction(self, "refine_fraction")
         check_choice(self, "refine_search", REFINEMENTS)
         check_int(self, "refine_patience", 0, optional=True)
-        if self.refine_start not in ("now", "success"):
-            raise ValueError(f"refine_start must be 'now' or 'success', got {self.refine_start!r}")
+        check_choice(self, "refine_start", ("now", "success"))
         try:
             lo, hi = (float(x) for x in self.crossover_range)
         except (TypeError, ValueError):

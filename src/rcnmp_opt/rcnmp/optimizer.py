@@ -328,7 +328,7 @@ class RCNMPOptimizer(BaseOptimizer):
         threshold = self.buffer.rewards[self.elite_indices()[-1]] if len(self.buffer) else None
         best = float(self.buffer.rewards.max()) if len(self.buffer) else None
         self._store(batch)  # 6. buffer
-        improved = best is None or (len(self.buffer) > 0 and self.buffer.rewards.max() > best)
+        improved = best is None or self.buffer.rewards.max() > best
         self.stalled = 0 if improved else self.stalled + 1
         self.succeeded = self.succeeded or any(
             bool(e.info.get("success")) for e in batch if e.info and not e.failed
