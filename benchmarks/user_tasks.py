@@ -40,9 +40,11 @@ RANGE = {  # noise in fractions of the action range
     "mutation_min": 0.005,
     "normalize_floor": 0.005,
 }
+SLOW = {"mutation_adaptation_rate": 0.5, "elite_latent_adaptation": "fixed"}
 VARIANTS: dict[str, dict[str, Any]] = {
     "rcnmp": {},
-    "rcnmp-previous": {"population_size": 40, "train_stop_tolerance": None},  # before 12/2026
+    "rcnmp-slow": SLOW,  # the defaults before the faster step size (12/2026)
+    "rcnmp-previous": {**SLOW, "population_size": 40, "train_stop_tolerance": None},  # before
     "rcnmp-grow": {"mutation_max": 0.4},
     "rcnmp-range": RANGE,
     "rcnmp-refine": {"refine_fraction": 0.25},

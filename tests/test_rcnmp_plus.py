@@ -16,6 +16,7 @@ from rcnmp_opt.rcnmp.replay import ReplayBuffer
 
 TINY = dict(encoder_layers=(32, 16), decoder_layers=(32,), latent_dim=4)
 T = 30
+HALF_RATE = dict(mutation_adaptation_rate=0.5)  # the 1/5th rule's log-steps of these tests
 
 
 def _told(seed: int = 0, generations: int = 1, **cfg) -> RCNMPOptimizer:
@@ -113,6 +114,7 @@ def test_new_fields_are_validated() -> None:
         dict(refine_search="trust_region"),
         dict(refine_patience=-1),
         dict(refine_start="later"),
+        dict(elite_latent_adaptation="cma"),
         dict(normalize_trajectories="median"),
         dict(decoder_basis=1),
         dict(decoder_basis=-2),
@@ -183,6 +185,24 @@ def test_elite_latents_lie_near_the_elite_posterior_means() -> None:
     assert np.median(nearest) < 0.25 * np.median(prior_nearest)
 
 
+def test_elite_latents_shrink_with_the_mutation_step_size() -> None:
+    def latents(opt: RCNMPOptimizer, ratio: float) -> torch.Tensor:  # at sigma = ratio * first
+        opt.step_size.sigma = opt.config.mutation.sigma * ratio
+        return opt.sample_latents(50, torch.Generator().manual_seed(2))  # the same draws
+
+    settings = dict(generations=2, replay_keep_random=None, mutation_min=1e-9)
+    fixed = _told(elite_latent_adaptation="fixed", **settings)
+    follows = _told(**settings)  # the default
+    assert follows.elite_scale() == pytest.approx(1.0)  # sigma is still its first value
+    mu = latents(follows, 1e-6)  # the picked elites' posterior means
+    step = latents(follows, 1.0) - mu
+    assert step.abs().mean() > 0.05
+    torch.testing.assert_close(latents(follows, 0.1) - mu, 0.1 * step, atol=1e-5, rtol=1e-3)
+    assert follows.elite_scale() == pytest.approx(0.1)
+    torch.testing.assert_close(latents(fixed, 0.1), latents(fixed, 1.0))  # fixed: unchanged
+    assert fixed.elite_scale() == 1.0
+
+
 def test_elite_gaussian_latents_follow_the_weighted_elite_mean_and_scatter() -> None:
     from rcnmp_opt.rcnmp.strategies import EliteGaussianLatents
 
@@ -195,6 +215,9 @@ def test_elite_gaussian_latents_follow_the_weighted_elite_mean_and_scatter() -> 
 
         def elite_indices(self) -> np.ndarray:
             return np.arange(5)
+
+        def elite_scale(self) -> float:
+            return 1.0
 
         def encode_entries(self, index: np.ndarray, g: torch.Generator):  # type: ignore[no-untyped-def]
             return self.mu[index], self.logvar[index]
@@ -215,23 +238,23 @@ def test_elite_gaussian_latents_follow_the_weighted_elite_mean_and_scatter() -> 
 
 def test_one_fifth_rule_narrows_after_failures_and_widens_after_successes() -> None:
     opt = _told(mutation_adaptation="one_fifth", mutation_sigma=0.1, mutation_min=0.001)
-    start = opt.step_size.sigma
+    start, rate = opt.step_size.sigma, opt.config.mutation.adaptation_rate
     cands = opt.ask()
     opt.tell(cands, [-1e6] * len(cands))  # nobody beats the elite
     assert opt.step_size.success_rate == 0.0
     narrowed = opt.step_size.sigma
-    assert narrowed == pytest.approx(start * np.exp(-0.5 * 0.2 / 0.8))
+    assert narrowed == pytest.approx(start * np.exp(-rate * 0.2 / 0.8))
     assert opt.current_mutation_scale() == narrowed
     cands = opt.ask()
     opt.tell(cands, [1e6] * len(cands))  # everybody does
     assert opt.step_size.success_rate == 1.0
-    assert opt.step_size.sigma == pytest.approx(min(0.1, narrowed * np.exp(0.5)))
+    assert opt.step_size.sigma == pytest.approx(min(0.1, narrowed * np.exp(rate)))
     schedule = _told(mutation_adaptation="schedule")
     assert schedule.current_mutation_scale() == schedule.config.mutation_scale(1)
 
 
 def test_refinement_candidates_mutate_the_best_with_their_own_step_size() -> None:
-    opt = _told(refine_fraction=0.25, mutation_sigma=0.1, mutation_min=0.001)
+    opt = _told(refine_fraction=0.25, mutation_sigma=0.1, mutation_min=0.001, **HALF_RATE)
     best = opt.buffer.trajectories[opt.buffer.best_index()].copy()
     cands = opt.ask()
     local = [c for c in cands if c.origin == "best+mutation"]
@@ -552,7 +575,7 @@ def test_training_stops_early_once_the_window_loss_stops_falling() -> None:
 
 
 def test_the_one_fifth_rule_grows_past_sigma_up_to_mutation_max() -> None:
-    opt = _told(mutation_sigma=0.1, mutation_min=0.001, mutation_max=0.4)
+    opt = _told(mutation_sigma=0.1, mutation_min=0.001, mutation_max=0.4, **HALF_RATE)
     for level, expected in enumerate((0.1 * np.exp(0.5), 0.1 * np.exp(1.0), 0.4), start=1):
         cands = opt.ask()
         opt.tell(cands, [1e6 * level + k for k in range(len(cands))])  # all beat the elite

@@ -172,6 +172,12 @@ def test_a_setting_whose_default_changed_after_it_was_added_matches_its_old_beha
     assert same_job(recorded, job)
     now = Job(ENV, "rcnmp", 0, 40, "unused", settings={**flat, "train_stop_tolerance": 0.02})
     assert not same_job(recorded, now)
+    # So was the elite latents' adaptation (added "fixed", then "step_size").
+    fixed = Job(ENV, "rcnmp", 0, 40, "unused", settings={"elite_latent_adaptation": "fixed"})
+    old = json.loads(json.dumps(resolved_settings(fixed)))
+    del old["population"]["elite_adaptation"]
+    assert same_settings(old, fixed)
+    assert not same_settings(old, Job(ENV, "rcnmp", 0, 40, "unused"))
 
 
 def test_an_unfinished_run_lacking_a_setting_is_run_again_not_resumed(tmp_path: Path) -> None:

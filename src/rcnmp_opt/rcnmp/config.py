@@ -176,12 +176,15 @@ class PopulationSettings(SettingsGroup):
     flat_names: ClassVar[dict[str, str]] = {
         "latents": "latent_sampling",
         "elite_scale": "elite_latent_scale",
+        "elite_adaptation": "elite_latent_adaptation",
     }
 
     latents: Literal["prior", "posterior", "elite", "elite_gaussian"] = "elite"
     """Latent sampling: prior N(0, v I) (paper), the best's posterior, elites', their Gaussian."""
     elite_scale: float = 1.0
     """Noise around an elite's posterior mean (or the elite Gaussian's spread), in its std units."""
+    elite_adaptation: Literal["fixed", "step_size"] = "step_size"
+    """elite_scale times the mutation's step size over its first (shrinks with it), or as set."""
     prior_variance_max: float = 10.0
     """Prior variance v = min(generation + 1, prior_variance_max) (paper: 10)."""
     posterior_variance_add: float = 14.0
@@ -204,6 +207,7 @@ class PopulationSettings(SettingsGroup):
     def __post_init__(self) -> None:
         check_choice(self, "latents", LATENT_SAMPLERS)
         check_number(self, "elite_scale")
+        check_choice(self, "elite_adaptation", ("fixed", "step_size"))
         check_number(self, "prior_variance_max", positive=True)
         check_number(self, "posterior_variance_add")
         if not isinstance(self.crossover, bool):
@@ -254,8 +258,8 @@ class MutationSettings(SettingsGroup):
     """Largest noise the 1/5th rule may grow to (None: sigma, so it only shrinks)."""
     adaptation: Literal["schedule", "one_fifth"] = "one_fifth"
     """Noise follows the paper's schedule, or Rechenberg's 1/5th success rule."""
-    adaptation_rate: float = 0.5
-    """Log-step of the 1/5th rule when every candidate succeeds."""
+    adaptation_rate: float = 1.0
+    """Log-step of the 1/5th rule when every candidate succeeds (-0.25 when none does)."""
     knots: int = 8
     """Noise knots spread over the horizon (paper: 20)."""
     degree: int = 3
@@ -428,6 +432,8 @@ _PAPER: dict[str, Any] = dict(
     prior_variance_max=10.0,
     time_features=0,
     mutation_adaptation="schedule",
+    mutation_adaptation_rate=0.5,  # inert under the schedule and the prior (not in the paper):
+    elite_latent_adaptation="fixed",  # RC-NMP+'s values before they changed, for the ablation
     mutation_sigma=0.1,
     mutation_decay=0.002,
     mutation_min=0.01,
@@ -515,5 +521,8 @@ single-sample steps ("literal", hours a run on a CPU)."""
 """Preset name -> flat overrides of the defaults (``docs/method.md`` says why each differs)."""
 
 RCNMPConfig.presets = PRESETS
-RCNMPConfig.before_added = {"train_stop_tolerance": None}  # added off, then made the default
+RCNMPConfig.before_added = {  # settings added off, then made the default
+    "train_stop_tolerance": None,
+    "elite_latent_adaptation": "fixed",
+}
 RCNMPConfig.family_presets = {"via_points": "via_points"}

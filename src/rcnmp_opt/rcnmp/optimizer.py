@@ -240,6 +240,14 @@ class RCNMPOptimizer(BaseOptimizer):
         by default, else fractions of each dimension's action range, :attr:`unit`)."""
         return self.step_size.scale(self.generation)
 
+    def elite_scale(self) -> float:
+        """The elite samplers' latent noise, in posterior std units: ``elite_scale``, times the
+        mutation's step size over its first one under ``elite_adaptation="step_size"``."""
+        p, m = self.config.population, self.config.mutation
+        if p.elite_adaptation == "fixed" or m.sigma <= 0:
+            return p.elite_scale
+        return p.elite_scale * self.current_mutation_scale() / m.sigma
+
     # ------------------------------------------------------------------ the model
     def standard_normal(self, n: int, generator: torch.Generator) -> torch.Tensor:
         """``n`` standard normal latents (n, L) drawn with ``generator``, on the device."""

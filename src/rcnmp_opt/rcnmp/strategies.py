@@ -201,8 +201,9 @@ class PosteriorLatents:
 @dataclass
 class EliteLatents:
     """Each latent around the posterior of an elite entry drawn at random,
-    ``z ~ N(mu_i, (elite_scale * std_i)^2)`` (RC-NMP+): decoding reproduces, and crossover
-    recombines, the best trajectories instead of averaging the prior's wide region."""
+    ``z ~ N(mu_i, (s * std_i)^2)`` with ``s`` :meth:`RCNMPOptimizer.elite_scale` (RC-NMP+):
+    decoding reproduces, and crossover recombines, the best trajectories instead of averaging
+    the prior's wide region."""
 
     settings: PopulationSettings
 
@@ -213,7 +214,7 @@ class EliteLatents:
         elite = opt.elite_indices()
         pick = torch.randint(len(elite), (n,), generator=generator).numpy()
         mu, logvar = opt.encode_entries(elite[pick], generator)
-        return mu + self.settings.elite_scale * torch.exp(0.5 * logvar) * eps
+        return mu + opt.elite_scale() * torch.exp(0.5 * logvar) * eps
 
 
 @dataclass
@@ -221,8 +222,9 @@ class EliteGaussianLatents:
     """One Gaussian fitted to the elite's encodings (an RC-NMP+ option, after CMA-ES's
     recombination): its mean the rank-weighted mean of the elite's posterior means (weights
     ``log(k + 1/2) - log(rank)``, best first), its covariance their weighted scatter plus their
-    weighted posterior variance, times ``elite_scale ** 2``. The samples spread along the
-    directions in which the elite differ, around a point nearer the best."""
+    weighted posterior variance, times ``s ** 2`` (:meth:`RCNMPOptimizer.elite_scale`). The
+    samples spread along the directions in which the elite differ, around a point nearer the
+    best."""
 
     settings: PopulationSettings
 
@@ -240,7 +242,7 @@ class EliteGaussianLatents:
         dev = mu - mean
         cov = (w[:, None] * dev).T @ dev + torch.diag(w @ logvar.exp())
         chol = torch.linalg.cholesky(cov)  # positive definite: the variance term is > 0
-        return mean + self.settings.elite_scale * eps @ chol.T
+        return mean + opt.elite_scale() * eps @ chol.T
 
 
 LATENT_SAMPLERS: dict[str, Callable[[PopulationSettings], LatentSampler]] = {
