@@ -259,7 +259,7 @@ class MutationSettings(SettingsGroup):
     adaptation: Literal["schedule", "one_fifth"] = "one_fifth"
     """Noise follows the paper's schedule, or Rechenberg's 1/5th success rule."""
     adaptation_rate: float = 1.0
-    """Log-step of the 1/5th rule when every candidate succeeds (-0.25 when none does)."""
+    """Log-step of the 1/5th rule when every candidate succeeds (minus a quarter: none does)."""
     knots: int = 8
     """Noise knots spread over the horizon (paper: 20)."""
     degree: int = 3
