@@ -51,6 +51,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "rcnmp-range-refine": {**RANGE, "refine_fraction": 0.25},
     "rcnmp-cma": {"refine_fraction": 0.25, "refine_search": "cma"},
     "rcnmp-range-cma": {**RANGE, "refine_fraction": 0.25, "refine_search": "cma"},
+    "rcnmp-shape-elite": {"mutation_shape": "elite"},
+    "rcnmp-shape-diagonal": {"mutation_shape": "elite_diagonal"},
+    "rcnmp-shape-learned": {"mutation_shape": "learned", "mutation_shape_weight": 0.2},
 }
 
 

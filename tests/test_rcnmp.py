@@ -66,6 +66,14 @@ def test_mutation_noise_is_smooth_and_zero_mean() -> None:
     assert 0.07 < noise.std() < 0.13  # the knots' standard deviation carries over
     moved = mutate(np.random.default_rng(0), np.zeros((400, 200, 2)), 0.1)
     np.testing.assert_allclose(moved, noise)  # mutate adds exactly that noise
+    # a factor shapes the same standard normals: the identity changes nothing, a scaling scales
+    same = smooth_noise(np.random.default_rng(0), 400, 200, 2, 0.1, shape=np.eye(40))
+    np.testing.assert_allclose(same, noise)
+    half_y = np.diag(np.tile([1.0, 0.5], 20))  # knot-major: dimension 1 at odd positions
+    shaped = smooth_noise(np.random.default_rng(0), 400, 200, 2, 0.1, shape=half_y)
+    np.testing.assert_allclose(shaped, noise * [1.0, 0.5])
+    with pytest.raises(ValueError, match=r"shape must have shape \(40, 40\)"):
+        smooth_noise(rng, 4, 200, 2, 0.1, shape=np.eye(20))
 
 
 def test_spline_matrix_interpolates_its_knots() -> None:

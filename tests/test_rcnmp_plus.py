@@ -121,6 +121,8 @@ def test_new_fields_are_validated() -> None:
         dict(reward_features=1),
         dict(time_features=8, decoder_basis=16),
         dict(crossover_mutation=-0.5),
+        dict(mutation_shape="cma"),
+        dict(mutation_shape_weight=1.5),
     ):
         with pytest.raises(ValueError):
             RCNMPConfig(**bad)
@@ -201,6 +203,83 @@ def test_elite_latents_shrink_with_the_mutation_step_size() -> None:
     assert follows.elite_scale() == pytest.approx(0.1)
     torch.testing.assert_close(latents(fixed, 0.1), latents(fixed, 1.0))  # fixed: unchanged
     assert fixed.elite_scale() == 1.0
+
+
+def _with_elite(trajs: np.ndarray, **cfg) -> RCNMPOptimizer:
+    """An optimizer (T=60, d=2) whose buffer holds ``trajs`` with falling rewards, best first."""
+    opt = RCNMPOptimizer(np.zeros((60, 2)), seed=0, population_size=8, **TINY, **cfg)
+    opt.buffer.add(trajs, -np.arange(len(trajs), dtype=float))
+    return opt
+
+
+def test_elite_shaped_noise_follows_the_elite_and_ignores_units() -> None:
+    from rcnmp_opt.rcnmp.operators import knot_projection
+    from rcnmp_opt.rcnmp.strategies import elite_knot_covariance
+
+    t = np.linspace(0, 1, 60)
+    elite = np.zeros((5, 60, 2))
+    elite[:, :, 0] = np.arange(5)[:, None] * np.sin(np.pi * t)  # the elite differ in x only
+    elite[:, :, 1] = 0.3
+    opt = _with_elite(elite, mutation_shape="elite", mutation_shape_weight=1.0)
+    cov = elite_knot_covariance(opt)
+    m = opt.config.mutation
+    assert cov is not None and np.trace(cov) == pytest.approx(cov.shape[0])  # mean variance 1
+    proj = knot_projection(60, m.knots, m.degree)
+    noise = opt.noise(4000, 0.1, shape=opt.noise_shape.factor(opt))
+    knots = np.einsum("kt,ntd->nkd", proj, noise)  # the knots the noise was drawn with
+    assert np.abs(noise[:, :, 1]).max() < 1e-6  # no noise where the elite agree (0.1 elsewhere)
+    np.testing.assert_allclose(knots.reshape(4000, -1).var(0), 0.01 * np.diag(cov), atol=2e-3)
+    half = _with_elite(elite, mutation_shape="elite")  # the default weight, 0.5
+    y = half.noise(4000, 0.1, shape=half.noise_shape.factor(half))[:, :, 1]
+    y_knots = np.einsum("kt,nt->nk", proj, y)  # half the independent variance is left there
+    np.testing.assert_allclose(y_knots.var(0), 0.5 * 0.01, rtol=0.1)
+    # the same elite in millimetres, with units="action_range" on a box 1000 times as wide
+    mm = RCNMPOptimizer(np.zeros((60, 2)), bounds=(-1e3, 1e3), units="action_range", **TINY)
+    metres = RCNMPOptimizer(np.zeros((60, 2)), bounds=(-1.0, 1.0), units="action_range", **TINY)
+    mm.buffer.add(elite * 1000.0, -np.arange(5.0))
+    metres.buffer.add(elite, -np.arange(5.0))
+    np.testing.assert_allclose(elite_knot_covariance(mm), elite_knot_covariance(metres))
+    # isotropic (the default), or an elite that do not differ: independent knots, same draws
+    for other in (_with_elite(elite), _with_elite(np.ones((5, 60, 2)), mutation_shape="elite")):
+        assert other.noise_shape.factor(other) is None
+
+
+def test_elite_diagonal_shape_scales_each_knot_without_mixing_them() -> None:
+    elite = np.random.default_rng(0).standard_normal((6, 60, 2)).cumsum(1) * 0.1
+    opt = _with_elite(elite, mutation_shape="elite_diagonal", mutation_shape_weight=0.7)
+    from rcnmp_opt.rcnmp.strategies import elite_knot_covariance
+
+    factor = opt.noise_shape.factor(opt)
+    cov = elite_knot_covariance(opt)
+    assert factor is not None and cov is not None
+    np.testing.assert_allclose(factor, np.diag(np.sqrt(0.3 + 0.7 * np.diag(cov))))
+    full = _with_elite(elite, mutation_shape="elite", mutation_shape_weight=0.7)
+    a = full.noise_shape.factor(full)
+    np.testing.assert_allclose(a @ a.T, 0.3 * np.eye(len(cov)) + 0.7 * cov, atol=1e-10)
+
+
+def test_learned_shape_takes_the_better_half_s_steps_at_its_rate() -> None:
+    from rcnmp_opt.rcnmp.strategies import knot_values
+
+    opt = _with_elite(np.zeros((2, 60, 2)), mutation_shape="learned", mutation_shape_weight=0.5)
+    shape = opt.noise_shape
+    assert shape.factor(opt) is None  # nothing learned yet: independent knots
+    t = np.linspace(0, 1, 60)
+    ref = np.full((60, 2), 0.2)
+    steps = np.zeros((8, 60, 2))
+    steps[:4, :, 0] = np.arange(1, 5)[:, None] * np.sin(np.pi * t)  # the better half: x only
+    steps[4:, :, 1] = 5.0  # the worse half moved y: ignored
+    shape.learn(opt, ref + steps, ref)
+    k = knot_values(opt, steps[:4])  # (4, K*d)
+    w = np.log(4.5) - np.log(np.arange(1, 5))
+    scatter = (w[:, None] * k).T @ k
+    scatter *= len(scatter) / np.trace(scatter)
+    np.testing.assert_allclose(shape.cov, 0.5 * np.eye(len(scatter)) + 0.5 * scatter)
+    assert np.trace(shape.cov) == pytest.approx(len(scatter))  # the step size keeps its meaning
+    a = shape.factor(opt)
+    np.testing.assert_allclose(a @ a.T, shape.cov, atol=1e-12)
+    shape.learn(opt, ref + steps, ref)  # a second generation: half again of what is left
+    np.testing.assert_allclose(shape.cov, 0.25 * np.eye(len(scatter)) + 0.75 * scatter)
 
 
 def test_elite_gaussian_latents_follow_the_weighted_elite_mean_and_scatter() -> None:
@@ -411,7 +490,7 @@ def test_smooth_initial_exploration_uses_its_own_knots() -> None:
 
 
 def test_new_state_round_trips_exactly() -> None:
-    opt = _told(generations=2, mutation_adaptation="one_fifth")
+    opt = _told(generations=3, mutation_adaptation="one_fifth", mutation_shape="learned")
     state = opt.state_dict()
     clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **state["config"])
     clone.load_state_dict(state)
@@ -419,6 +498,8 @@ def test_new_state_round_trips_exactly() -> None:
         clone.step_size.sigma == opt.step_size.sigma
         and clone.step_size.success_rate == opt.step_size.success_rate
     )
+    assert opt.noise_shape.cov is not None  # learned from generations 1 and 2
+    np.testing.assert_array_equal(clone.noise_shape.cov, opt.noise_shape.cov)
     a, b = opt.ask(), clone.ask()
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x.trajectory, y.trajectory)

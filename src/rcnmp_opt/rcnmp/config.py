@@ -39,6 +39,7 @@ from rcnmp_opt.core.config import (
 from rcnmp_opt.rcnmp.refine import REFINEMENTS
 from rcnmp_opt.rcnmp.strategies import (
     LATENT_SAMPLERS,
+    NOISE_SHAPES,
     NORMALIZATIONS,
     REWARD_CONDITIONS,
     STEP_SIZES,
@@ -240,6 +241,8 @@ class MutationSettings(SettingsGroup):
         "sigma_max": "mutation_max",
         "adaptation": "mutation_adaptation",
         "adaptation_rate": "mutation_adaptation_rate",
+        "shape": "mutation_shape",
+        "shape_weight": "mutation_shape_weight",
         "knots": "mutation_knots",
         "degree": "mutation_degree",
         "crossover_scale": "crossover_mutation",
@@ -260,6 +263,10 @@ class MutationSettings(SettingsGroup):
     """Noise follows the paper's schedule, or Rechenberg's 1/5th success rule."""
     adaptation_rate: float = 1.0
     """Log-step of the 1/5th rule when every candidate succeeds (minus a quarter: none does)."""
+    shape: Literal["isotropic", "elite", "elite_diagonal", "learned"] = "isotropic"
+    """Knots independent, correlated as the elite differ (or only scaled so), or learned."""
+    shape_weight: float = 0.5
+    """The elite's share in the knots' covariance, or each generation's share in the learned."""
     knots: int = 8
     """Noise knots spread over the horizon (paper: 20)."""
     degree: int = 3
@@ -283,6 +290,8 @@ class MutationSettings(SettingsGroup):
                 f"mutation_max must be at least mutation_sigma ({self.sigma}), got {self.sigma_max}"
             )
         check_choice(self, "adaptation", STEP_SIZES)
+        check_choice(self, "shape", NOISE_SHAPES)
+        check_fraction(self, "shape_weight")
         check_positive_int(self, "knots")
         if not 1 <= self.degree < self.knots:
             raise ValueError(

@@ -4,7 +4,9 @@
   up to a cut time and with the latent of parent B after it; the mirror child swaps the parents.
   :func:`crossover_latents` builds the per-time latents; the model decodes them.
 - Mutation (task space): smoothed Gaussian noise, i.e. ``n_knots`` Gaussian values interpolated by
-  a spline of the given degree to the full horizon, added to each trajectory.
+  a spline of the given degree to the full horizon, added to each trajectory. The knots are
+  independent, or correlated through a ``shape`` factor (an RC-NMP+ option);
+  :func:`knot_projection` maps trajectories back to least-squares knot values.
 
 Every function that samples takes an explicit ``numpy.random.Generator``.
 """
@@ -17,7 +19,14 @@ import numpy as np
 import torch
 from scipy.interpolate import make_interp_spline
 
-__all__ = ["crossover_latents", "draw_cuts", "mutate", "smooth_noise", "spline_matrix"]
+__all__ = [
+    "crossover_latents",
+    "draw_cuts",
+    "knot_projection",
+    "mutate",
+    "smooth_noise",
+    "spline_matrix",
+]
 
 
 @lru_cache(maxsize=32)
@@ -40,6 +49,15 @@ def spline_matrix(horizon: int, n_knots: int, degree: int) -> np.ndarray:
     return m
 
 
+@lru_cache(maxsize=32)
+def knot_projection(horizon: int, n_knots: int, degree: int) -> np.ndarray:
+    """Linear map, shape (n_knots, horizon), from a trajectory to the knot values whose spline
+    (:func:`spline_matrix`) is nearest to it in least squares. Read-only (cached)."""
+    p = np.linalg.pinv(spline_matrix(horizon, n_knots, degree))
+    p.setflags(write=False)
+    return p
+
+
 def smooth_noise(
     rng: np.random.Generator,
     n: int,
@@ -49,6 +67,7 @@ def smooth_noise(
     *,
     n_knots: int = 20,
     degree: int = 5,
+    shape: np.ndarray | None = None,
 ) -> np.ndarray:
     """Smoothed Gaussian noise, shape (n, horizon, dim).
 
@@ -61,6 +80,10 @@ def smooth_noise(
             (shape (n,)), in the units of the trajectory.
         n_knots: Gaussian knots spread evenly over the horizon (paper: 20).
         degree: spline degree (paper: 5, quintic, for the bottle task; 3 for via points).
+        shape: None for independent knots, else a factor ``A`` of shape
+            (n_knots * dim, n_knots * dim): the knots, flattened knot-major (knot ``k`` and
+            dimension ``j`` at ``k * dim + j``), are ``sigma * A @ eps`` with covariance
+            ``sigma**2 * A @ A.T``. Both draw the same standard normals.
     """
     sigma = np.asarray(sigma, dtype=np.float64)
     if np.any(sigma < 0) or not np.all(np.isfinite(sigma)):
@@ -69,7 +92,13 @@ def smooth_noise(
         if sigma.shape != (n,):
             raise ValueError(f"sigma must be a scalar or have shape ({n},), got {sigma.shape}")
         sigma = sigma[:, None, None]
-    knots = rng.standard_normal((n, n_knots, dim)) * sigma
+    eps = rng.standard_normal((n, n_knots, dim))
+    if shape is not None:
+        size = n_knots * dim
+        if np.shape(shape) != (size, size):
+            raise ValueError(f"shape must have shape ({size}, {size}), got {np.shape(shape)}")
+        eps = (eps.reshape(n, size) @ np.asarray(shape).T).reshape(n, n_knots, dim)
+    knots = eps * sigma
     return np.einsum("tk,nkd->ntd", spline_matrix(horizon, n_knots, degree), knots)
 
 

@@ -43,6 +43,7 @@ from rcnmp_opt.rcnmp.refine import REFINEMENTS
 from rcnmp_opt.rcnmp.replay import ReplayBuffer
 from rcnmp_opt.rcnmp.strategies import (
     LATENT_SAMPLERS,
+    NOISE_SHAPES,
     REWARD_CONDITIONS,
     STEP_SIZES,
     Normalizer,
@@ -142,6 +143,8 @@ class RCNMPOptimizer(BaseOptimizer):
         self.reward_condition = REWARD_CONDITIONS[c.training.reward_condition]
         self.latent_sampler = LATENT_SAMPLERS[c.population.latents](c.population)
         self.step_size = STEP_SIZES[c.mutation.adaptation](c.mutation)
+        self.noise_shape = NOISE_SHAPES[c.mutation.shape](c.mutation)
+        """How the mutation's knots are correlated (``mutation.shape``; :data:`NOISE_SHAPES`)."""
         self.refinement = REFINEMENTS[c.population.refine_search](self)
         """The local search of the refinement candidates (``population.refine_fraction``,
         ``population.refine_search``; :mod:`rcnmp_opt.rcnmp.refine`)."""
@@ -193,7 +196,7 @@ class RCNMPOptimizer(BaseOptimizer):
         if c.mutation.enabled:  # 4. mutation
             sigma = np.full(len(trajs), self.current_mutation_scale())
             sigma[n_sample:] *= c.mutation.crossover_scale
-            trajs = trajs + self.noise(len(trajs), sigma)
+            trajs = trajs + self.noise(len(trajs), sigma, shape=self.noise_shape.factor(self))
             origins = [o + "+mutation" for o in origins]
         if n_refine:  # local search around the best so far, beside the model
             first = self._next_id + len(trajs)  # ask() numbers the proposals in order
@@ -226,12 +229,19 @@ class RCNMPOptimizer(BaseOptimizer):
         cuts = draw_cuts(self.rng, m, lo, max(hi, lo + 1))
         return self.decode(crossover_latents(z[:m], z[m:], cuts, self.horizon))  # (2m, T, L)
 
-    def noise(self, n: int, sigma: float | np.ndarray, n_knots: int | None = None) -> np.ndarray:
-        """Smoothed noise (n, T, d) of the mutation's spline, ``sigma`` in ``units``."""
+    def noise(
+        self,
+        n: int,
+        sigma: float | np.ndarray,
+        n_knots: int | None = None,
+        shape: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Smoothed noise (n, T, d) of the mutation's spline, ``sigma`` in ``units``, its knots
+        correlated by the factor ``shape`` (None: independent; :func:`smooth_noise`)."""
         m = self.config.mutation
         knots = m.knots if n_knots is None else n_knots
         noise = smooth_noise(
-            self.rng, n, self.horizon, self.dim, sigma, n_knots=knots, degree=m.degree
+            self.rng, n, self.horizon, self.dim, sigma, n_knots=knots, degree=m.degree, shape=shape
         )
         return noise * self.unit
 
@@ -335,6 +345,7 @@ class RCNMPOptimizer(BaseOptimizer):
         # The step sizes are judged against the buffer the generation was proposed from.
         threshold = self.buffer.rewards[self.elite_indices()[-1]] if len(self.buffer) else None
         best = float(self.buffer.rewards.max()) if len(self.buffer) else None
+        reference = self.buffer.trajectories[self.buffer.best_index()] if len(self.buffer) else None
         self._store(batch)  # 6. buffer
         improved = best is None or self.buffer.rewards.max() > best
         self.stalled = 0 if improved else self.stalled + 1
@@ -345,6 +356,12 @@ class RCNMPOptimizer(BaseOptimizer):
         local = [e for e in batch if e.candidate.origin == REFINE_ORIGIN]
         if threshold is not None and model:  # 7. adapt (failed rollouts are -inf: no success)
             self.step_size.adapt(np.array(model), float(threshold))
+        if reference is not None:  # the knots' shape learns from the model's successful steps
+            told = [e for e in batch if e.candidate.origin != REFINE_ORIGIN and not e.failed]
+            told.sort(key=lambda e: -e.reward)
+            if told:
+                trajs = np.stack([e.candidate.trajectory for e in told])
+                self.noise_shape.learn(self, trajs, reference)
         if best is not None and local:
             self.refinement.learn(self, local, best)
         if len(self.buffer) == 0:
@@ -418,6 +435,7 @@ class RCNMPOptimizer(BaseOptimizer):
             "trained_steps": self.trained_steps,
             "last_loss": self.last_loss,
             **self.step_size.state_dict(),
+            **self.noise_shape.state_dict(),
             **self.refinement.state_dict(),
             "stalled": self.stalled,
             "succeeded": self.succeeded,
@@ -449,6 +467,7 @@ class RCNMPOptimizer(BaseOptimizer):
         self.trained_steps = int(state["trained_steps"])
         self.last_loss = dict(state["last_loss"])
         self.step_size.load_state_dict(state)
+        self.noise_shape.load_state_dict(state)
         self.refinement.load_state_dict(state)
         self.stalled = int(state.get("stalled", 0))
         self.succeeded = bool(state.get("succeeded", False))

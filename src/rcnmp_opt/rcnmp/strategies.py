@@ -8,7 +8,8 @@ not another ``if`` in the optimizer:
 - :class:`Normalizer` (:data:`NORMALIZATIONS`): what the network models (raw trajectories or
   deviations from the buffer's mean or best, in units of their spread);
 - :data:`LATENT_SAMPLERS`: where a generation's latents come from;
-- :data:`STEP_SIZES`: how the mutation's noise evolves over generations.
+- :data:`STEP_SIZES`: how the mutation's noise evolves over generations;
+- :data:`NOISE_SHAPES`: how the mutation's noise knots are correlated.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "LATENT_SAMPLERS",
+    "NOISE_SHAPES",
     "NORMALIZATIONS",
     "REWARD_CONDITIONS",
     "STEP_SIZES",
@@ -330,3 +332,160 @@ STEP_SIZES: dict[str, Callable[[MutationSettings], StepSize]] = {
     "one_fifth": OneFifthRule,
 }
 """``mutation.adaptation`` -> the step-size rule's class (built from the mutation settings)."""
+
+
+# ------------------------------------------------------------------------ mutation shape
+
+
+class NoiseShape(Protocol):
+    """How the mutation's noise knots are correlated (``mutation.shape``)."""
+
+    def factor(self, opt: RCNMPOptimizer) -> np.ndarray | None:
+        """The knots' factor ``A``, shape (K*d, K*d), for the generation being proposed (None:
+        independent knots); see :func:`~rcnmp_opt.rcnmp.operators.smooth_noise`."""
+        ...
+
+    def learn(self, opt: RCNMPOptimizer, trajectories: np.ndarray, reference: np.ndarray) -> None:
+        """Learn from a told generation: its model candidates (n, T, d), best first, and the
+        best trajectory (T, d) of the buffer they were proposed from."""
+        ...
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+def knot_values(opt: RCNMPOptimizer, trajectories: np.ndarray) -> np.ndarray:
+    """Trajectories (n, T, d), in ``units``, as least-squares values of the mutation's knots,
+    flattened knot-major, shape (n, K*d) (:func:`~rcnmp_opt.rcnmp.operators.knot_projection`)."""
+    from rcnmp_opt.rcnmp.operators import knot_projection
+
+    m = opt.config.mutation
+    proj = knot_projection(opt.horizon, m.knots, m.degree)  # (K, T)
+    values = np.einsum("kt,ntd->nkd", proj, np.asarray(trajectories) / opt.unit)
+    return values.reshape(len(values), -1)
+
+
+def _rank_weights(k: int) -> np.ndarray:
+    """CMA-ES's recombination weights of ``k`` ranked points, best first, summing to 1."""
+    w = math.log(k + 0.5) - np.log(np.arange(1, k + 1))
+    return w / w.sum()
+
+
+def _unit_trace(scatter: np.ndarray) -> np.ndarray | None:
+    """``scatter`` scaled to trace ``len(scatter)`` (a mean variance of 1); None when it is
+    (numerically) zero."""
+    trace = float(np.trace(scatter))
+    if not np.isfinite(trace) or trace <= 1e-12 * len(scatter):
+        return None
+    return scatter * (len(scatter) / trace)
+
+
+def _square_root(cov: np.ndarray) -> np.ndarray:
+    """A factor ``A`` with ``A @ A.T == cov`` for a positive semi-definite ``cov`` (from its
+    eigendecomposition: it needs no positive pivot, unlike a Cholesky factor)."""
+    values, vectors = np.linalg.eigh(cov)
+    return vectors * np.sqrt(np.clip(values, 0.0, None))
+
+
+def elite_knot_covariance(opt: RCNMPOptimizer) -> np.ndarray | None:
+    """The elite's spread in the noise knots' space, shape (K*d, K*d), scaled to a mean variance
+    of 1 (trace ``K*d``): the scatter of the elite's knot values (:func:`knot_values`) about
+    their rank-weighted mean, weighted as :class:`EliteGaussianLatents` weights the elite's
+    encodings. None when the elite do not differ (fewer than two, or all equal)."""
+    elite = opt.elite_indices()
+    if len(elite) < 2:
+        return None
+    knots = knot_values(opt, opt.buffer.trajectories[elite])  # best first
+    w = _rank_weights(len(elite))
+    dev = knots - w @ knots
+    return _unit_trace((w[:, None] * dev).T @ dev)
+
+
+class _Stateless:
+    def learn(self, opt: RCNMPOptimizer, trajectories: np.ndarray, reference: np.ndarray) -> None:
+        del opt, trajectories, reference
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        del state
+
+
+@dataclass
+class IsotropicShape(_Stateless):
+    """Independent knots of equal spread (the paper)."""
+
+    settings: MutationSettings
+
+    def factor(self, opt: RCNMPOptimizer) -> np.ndarray | None:
+        del opt
+        return None
+
+
+@dataclass
+class EliteShape(_Stateless):
+    """Knots correlated as the elite differ (RC-NMP+ option): covariance ``(1 - c) I + c C``
+    with ``C`` :func:`elite_knot_covariance` and ``c`` the mutation's ``shape_weight``; its
+    trace stays ``K*d``, so the step size still sets the mean variance of a knot. The noise
+    goes mostly along the directions in which the good trajectories differ, with no state of
+    its own. ``diagonal``: only each knot's own variance (``"elite_diagonal"``)."""
+
+    settings: MutationSettings
+    diagonal: bool = False
+
+    def factor(self, opt: RCNMPOptimizer) -> np.ndarray | None:
+        c = self.settings.shape_weight
+        cov = elite_knot_covariance(opt)
+        if cov is None or c <= 0:
+            return None
+        if self.diagonal:
+            return np.diag(np.sqrt((1.0 - c) + c * np.diag(cov)))
+        return _square_root((1.0 - c) * np.eye(len(cov)) + c * cov)
+
+
+class LearnedShape:
+    """Knots' covariance learned from the steps that worked, as CMA-ES's rank-mu update learns
+    its covariance (RC-NMP+ option): after each generation, ``C = (1 - c) C + c S`` with ``c``
+    the mutation's ``shape_weight`` and ``S`` the rank-weighted scatter of the better half's
+    steps from the best trajectory they were proposed around (in knot values, scaled to trace
+    ``K*d`` like ``C``, which starts as the identity). Part of the optimizer's state."""
+
+    def __init__(self, settings: MutationSettings) -> None:
+        self.settings = settings
+        self.cov: np.ndarray | None = None
+        """The learned covariance (K*d, K*d); None until the first generation is learned."""
+
+    def factor(self, opt: RCNMPOptimizer) -> np.ndarray | None:
+        del opt
+        return None if self.cov is None else _square_root(self.cov)
+
+    def learn(self, opt: RCNMPOptimizer, trajectories: np.ndarray, reference: np.ndarray) -> None:
+        mu = len(trajectories) // 2
+        if mu < 2:
+            return
+        steps = knot_values(opt, trajectories[:mu] - reference)
+        w = _rank_weights(mu)
+        scatter = _unit_trace((w[:, None] * steps).T @ steps)
+        if scatter is None:
+            return
+        cov = np.eye(len(scatter)) if self.cov is None else self.cov
+        c = self.settings.shape_weight
+        self.cov = (1.0 - c) * cov + c * scatter
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"mutation_shape_cov": None if self.cov is None else self.cov.tolist()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        cov = state.get("mutation_shape_cov")
+        self.cov = None if cov is None else np.asarray(cov, dtype=np.float64)
+
+
+NOISE_SHAPES: dict[str, Callable[[MutationSettings], NoiseShape]] = {
+    "isotropic": IsotropicShape,
+    "elite": EliteShape,
+    "elite_diagonal": lambda settings: EliteShape(settings, diagonal=True),
+    "learned": LearnedShape,
+}
+"""``mutation.shape`` -> the knots' correlation's class (built from the mutation settings)."""
