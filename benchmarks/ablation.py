@@ -72,7 +72,7 @@ CHANGES: dict[str, tuple[str, ...]] = {
     "step size 3e-3 and KL weight": ("learning_rate", "beta"),
     "quiet crossover children": ("crossover_mutation",),
     "generations of 20 with early-stopped training": ("population_size", "train_stop_tolerance"),
-    "1/5th-rule log-step 1 (was 0.5)": ("mutation_adaptation_rate",),
+    "1/5th-rule log-step 2 (via points 1)": ("mutation_adaptation_rate",),
     "elite latents shrinking with the step size": ("elite_latent_adaptation",),
 }
 

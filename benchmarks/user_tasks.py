@@ -40,9 +40,11 @@ RANGE = {  # noise in fractions of the action range
     "mutation_min": 0.005,
     "normalize_floor": 0.005,
 }
-SLOW = {"mutation_adaptation_rate": 0.5, "elite_latent_adaptation": "fixed"}
+EIGHT_KNOTS = {"mutation_knots": 8, "mutation_adaptation_rate": 1.0}  # before 5 knots, rate 2
+SLOW = {**EIGHT_KNOTS, "mutation_adaptation_rate": 0.5, "elite_latent_adaptation": "fixed"}
 VARIANTS: dict[str, dict[str, Any]] = {
     "rcnmp": {},
+    "rcnmp-eight-knots": EIGHT_KNOTS,  # the defaults before 5 knots and log-step 2 (12/2026)
     "rcnmp-slow": SLOW,  # the defaults before the faster step size (12/2026)
     "rcnmp-previous": {**SLOW, "population_size": 40, "train_stop_tolerance": None},  # before
     "rcnmp-grow": {"mutation_max": 0.4},

@@ -67,7 +67,7 @@ def test_presets_are_data_and_chosen_explicitly() -> None:
     )
     for name, overrides in PRESETS.items():
         preset = RCNMPConfig.preset(name)
-        assert all(preset.get(k) == RCNMPConfig(**{k: v}).get(k) for k, v in overrides.items())
+        assert preset == RCNMPConfig(**overrides)  # the preset is its overrides, nothing more
     assert RCNMPConfig.preset("paper", beta=0.5).training.beta == 0.5
     with pytest.raises(ValueError, match=r"no preset 'fast'.*'paper'"):
         RCNMPConfig.preset("fast")

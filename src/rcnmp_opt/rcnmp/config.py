@@ -261,13 +261,13 @@ class MutationSettings(SettingsGroup):
     """Largest noise the 1/5th rule may grow to (None: sigma, so it only shrinks)."""
     adaptation: Literal["schedule", "one_fifth"] = "one_fifth"
     """Noise follows the paper's schedule, or Rechenberg's 1/5th success rule."""
-    adaptation_rate: float = 1.0
+    adaptation_rate: float = 2.0
     """Log-step of the 1/5th rule when every candidate succeeds (minus a quarter: none does)."""
     shape: Literal["isotropic", "elite", "elite_diagonal", "learned"] = "isotropic"
     """Knots independent, correlated as the elite differ (or only scaled so), or learned."""
     shape_weight: float = 0.5
     """The elite's share in the knots' covariance, or each generation's share in the learned."""
-    knots: int = 8
+    knots: int = 5
     """Noise knots spread over the horizon (paper: 20)."""
     degree: int = 3
     """Spline degree of the noise (paper: 5 bottle, 3 via points)."""
@@ -493,6 +493,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "initial_noise": 0.3,
         "initial_knots": 8,
         "train_stop_tolerance": None,
+        "mutation_adaptation_rate": 1.0,  # the log-step these settings were judged with
     },
     "via_points_paper": {**_PAPER, **_VIA_POINTS},
 }
