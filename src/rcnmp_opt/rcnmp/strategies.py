@@ -219,6 +219,12 @@ class EliteLatents:
         return mu + opt.elite_scale() * torch.exp(0.5 * logvar) * eps
 
 
+def _rank_weights(k: int) -> np.ndarray:
+    """CMA-ES's recombination weights of ``k`` ranked points, best first, summing to 1."""
+    w = math.log(k + 0.5) - np.log(np.arange(1, k + 1))
+    return w / w.sum()
+
+
 @dataclass
 class EliteGaussianLatents:
     """One Gaussian fitted to the elite's encodings (an RC-NMP+ option, after CMA-ES's
@@ -236,10 +242,7 @@ class EliteGaussianLatents:
         eps = opt.standard_normal(n, generator)
         elite = opt.elite_indices()
         mu, logvar = opt.encode_entries(elite, generator)  # (k, L), best first
-        k = len(elite)
-        ranks = torch.arange(1, k + 1, dtype=mu.dtype, device=mu.device)
-        w = math.log(k + 0.5) - torch.log(ranks)
-        w = w / w.sum()
+        w = torch.as_tensor(_rank_weights(len(elite)), dtype=mu.dtype, device=mu.device)
         mean = w @ mu
         dev = mu - mean
         cov = (w[:, None] * dev).T @ dev + torch.diag(w @ logvar.exp())
@@ -366,12 +369,6 @@ def knot_values(opt: RCNMPOptimizer, trajectories: np.ndarray) -> np.ndarray:
     return values.reshape(len(values), -1)
 
 
-def _rank_weights(k: int) -> np.ndarray:
-    """CMA-ES's recombination weights of ``k`` ranked points, best first, summing to 1."""
-    w = math.log(k + 0.5) - np.log(np.arange(1, k + 1))
-    return w / w.sum()
-
-
 def _unit_trace(scatter: np.ndarray) -> np.ndarray | None:
     """``scatter`` scaled to trace ``len(scatter)`` (a mean variance of 1); None when it is
     (numerically) zero."""
@@ -437,8 +434,8 @@ class EliteShape(_Stateless):
 
     def factor(self, opt: RCNMPOptimizer) -> np.ndarray | None:
         c = self.settings.shape_weight
-        cov = elite_knot_covariance(opt)
-        if cov is None or c <= 0:
+        cov = elite_knot_covariance(opt) if c > 0 else None
+        if cov is None:
             return None
         if self.diagonal:
             return np.diag(np.sqrt((1.0 - c) + c * np.diag(cov)))
