@@ -10,7 +10,11 @@ training loss (the model must still fit).
 
 ``--set KEY=VALUE`` (repeatable; VALUE as JSON, else a string) changes a config field, and then
 the default configuration is timed too, alternating generation by generation on the same
-machine, so the two medians and their ratio come from one run.
+machine, so the two medians and their ratio come from one run. ``--reference no-flush`` times
+the defaults against themselves with the Adam moments' flush off (``FLUSH_EVERY = None``: the
+code before it, subnormal moments and all).
+
+    .venv/bin/python benchmarks/bench_optimizer.py --reference no-flush
 
 Target (docs/benchmarks.md): a median of 0.3 s or less per generation of 40 on 2 CPU cores
 (1.0 s before), without losing the fit: compare the final NLL with the defaults'.
@@ -29,6 +33,7 @@ import numpy as np
 import torch
 
 import rcnmp_opt  # noqa: F401  (registers the environments)
+import rcnmp_opt.rcnmp.optimizer as rcnmp_module
 from rcnmp_opt import RCNMPOptimizer
 
 
@@ -39,7 +44,8 @@ def _value(text: str) -> object:
         return text
 
 
-def _generation(opt: RCNMPOptimizer, env: gym.Env) -> float:
+def _generation(opt: RCNMPOptimizer, env: gym.Env, flush: int | None) -> float:
+    rcnmp_module.FLUSH_EVERY = flush
     start = time.perf_counter()
     cands = opt.ask()
     ask_done = time.perf_counter()
@@ -57,6 +63,12 @@ def main() -> None:
         "--population", type=int, default=40, help="candidates a generation (the target's 40)"
     )
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument(
+        "--reference",
+        choices=("defaults", "no-flush"),
+        default="defaults",
+        help="what --set is compared with; no-flush: the defaults without the moments' flush",
+    )
     args = parser.parse_args()
     overrides = {}
     for item in args.set:
@@ -67,14 +79,19 @@ def main() -> None:
 
     env = gym.make("rcnmp/BottlePassing2D-v0")
     size = {"population_size": args.population}
+    flush, ref_flush = rcnmp_module.FLUSH_EVERY, rcnmp_module.FLUSH_EVERY
+    if args.reference == "no-flush":
+        ref_flush = None
     opt = RCNMPOptimizer.from_env(env, seed=args.seed, **{**size, **overrides})
-    ref = RCNMPOptimizer.from_env(env, seed=args.seed, **size) if overrides else None
+    compared = overrides or args.reference != "defaults"
+    ref = RCNMPOptimizer.from_env(env, seed=args.seed, **size) if compared else None
+    ref_name = "defaults" if args.reference == "defaults" else "defaults without the flush"
     c = opt.config
     times, ref_times, fits, steps = [], [], [], []
     for _ in range(args.generations):
-        t = _generation(opt, env)
+        t = _generation(opt, env, flush)
         if ref is not None:
-            t_ref = _generation(ref, env)
+            t_ref = _generation(ref, env, ref_flush)
         if opt.generation > 1:  # generation 0 trains from scratch with train_steps_first
             times.append(t)
             steps.append(opt.last_train_steps)
@@ -98,8 +115,8 @@ def main() -> None:
     if ref_times:
         ref_med = statistics.median(ref_times)
         print(
-            f"defaults, alternating with it: median {ref_med:.3f} s; "
-            f"ratio {med / ref_med:.2f}x the defaults' time"
+            f"{ref_name}, alternating with it: median {ref_med:.3f} s; "
+            f"the timed setting takes {med / ref_med:.2f}x its time"
         )
     mean_steps = statistics.mean(steps)
     print(
@@ -113,7 +130,7 @@ def main() -> None:
     )
     if ref is not None:
         r = ref.last_loss
-        print(f"defaults' final training loss: {r['loss']:.3f} (NLL per point {r['nll']:.3f})")
+        print(f"{ref_name}' final training loss: {r['loss']:.3f} (NLL per point {r['nll']:.3f})")
     print(f"target 0.3 s (1.0 s before): {'met' if med <= 0.3 else 'MISSED'}")
 
 

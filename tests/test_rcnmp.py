@@ -22,6 +22,7 @@ from rcnmp_opt.rcnmp.operators import (
     smooth_noise,
     spline_matrix,
 )
+from rcnmp_opt.rcnmp.optimizer import FLUSH_EVERY, flush_tiny_moments
 from rcnmp_opt.rcnmp.replay import ReplayBuffer
 
 TINY = dict(encoder_layers=(32, 16), decoder_layers=(32,), latent_dim=4)
@@ -117,6 +118,52 @@ def test_loss_is_nll_plus_beta_kl_and_decreases_with_training() -> None:
         loss.backward()
         adam.step()
     assert float(nll) < first - 1.0
+
+
+def _subnormals(adam: torch.optim.Optimizer) -> int:
+    tiny = torch.finfo(torch.float32).tiny  # the smallest normal float32
+    return sum(
+        int(((v != 0) & (v.abs() < tiny)).sum())
+        for state in adam.state.values()
+        for key, v in state.items()
+        if key.startswith("exp_avg")
+    )
+
+
+def test_tiny_adam_moments_are_zeroed_and_the_rest_left_alone() -> None:
+    w = torch.zeros(6, requires_grad=True)
+    adam = torch.optim.Adam([w], lr=1e-3, fused=True)
+    w.grad = torch.ones(6)
+    adam.step()
+    m = adam.state[w]["exp_avg"]
+    m.copy_(torch.tensor([1e-20, -1e-31, 1e-38, 0.0, 5e-30, -2e-29]))
+    v_before = adam.state[w]["exp_avg_sq"].clone()
+    assert flush_tiny_moments(adam) == 2  # below 1e-30 and not already zero
+    assert m.tolist() == pytest.approx([1e-20, 0.0, 0.0, 0.0, 5e-30, -2e-29], rel=1e-6, abs=0)
+    assert torch.equal(adam.state[w]["exp_avg_sq"], v_before)  # none tiny there
+    # A weight whose gradient stops: its first moment would shrink into subnormals.
+    assert FLUSH_EVERY is not None and FLUSH_EVERY < 175  # sooner than 1e-30 becomes subnormal
+    flushed, plain = [torch.zeros(3, requires_grad=True) for _ in range(2)]
+    adams = [torch.optim.Adam([p], lr=1e-3, fused=True) for p in (flushed, plain)]
+    for step in range(1, 1001):
+        for p, a in zip((flushed, plain), adams, strict=True):
+            p.grad = torch.full((3,), 1e-3 if step == 1 else 0.0)
+            a.step()
+        if step % FLUSH_EVERY == 0:
+            flush_tiny_moments(adams[0])
+    assert _subnormals(adams[1]) > 0  # what the flush prevents
+    assert _subnormals(adams[0]) == 0
+    assert torch.equal(flushed, plain)  # and no weight moved differently
+
+
+def test_training_leaves_no_subnormal_adam_moment() -> None:
+    env = gym.make("rcnmp/BottlePassing2D-v0")
+    opt = RCNMPOptimizer.from_env(env, seed=0, population_size=10, train_steps_first=1200)
+    cands = opt.ask()
+    rewards, _ = env.unwrapped.score(np.stack([c.trajectory for c in cands]))
+    opt.tell(cands, rewards.tolist())
+    assert opt.last_train_steps == 1200
+    assert _subnormals(opt._adam) == 0
 
 
 # ---------------------------------------------------------------------------------- replay

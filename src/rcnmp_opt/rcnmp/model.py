@@ -231,7 +231,7 @@ class RCNMP(nn.Module):
         reward = self._reward(reward)
         if z.ndim == 2:  # one decoder pass per sample, shared by its time points
             w = self.decoder(torch.cat([z, reward], dim=-1)).view(B, 2 * self.dim, K)
-            out = torch.einsum("bnk,bck->bnc", phi, w)
+            out = torch.bmm(phi, w.transpose(1, 2))  # "bnk,bck->bnc", without einsum's parsing
         else:  # per-time latents: the weights of each time point from its own z
             r = reward[:, None, :].expand(-1, n_t, -1)
             w = self.decoder(torch.cat([z, r], dim=-1)).view(B, n_t, 2 * self.dim, K)

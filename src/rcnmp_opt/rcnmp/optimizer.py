@@ -59,6 +59,39 @@ window, since one mini-batch's loss is noisy)."""
 REFINE_ORIGIN = "best+mutation"
 """The origin of the refinement candidates (``population.refine_fraction``)."""
 
+FLUSH_EVERY: int | None = 50
+"""Adam steps between two :func:`flush_tiny_moments` calls of a training (None: never, which
+``benchmarks/bench_optimizer.py --reference no-flush`` times)."""
+
+TINY_MOMENT = 1e-30
+"""Adam moments smaller than this in magnitude are set to zero (:func:`flush_tiny_moments`)."""
+
+
+def flush_tiny_moments(adam: torch.optim.Optimizer, below: float = TINY_MOMENT) -> int:
+    """Set the Adam moments smaller than ``below`` in magnitude to exactly zero; the number set.
+
+    A weight whose gradient is zero (a ReLU that no sample activates) keeps a first moment that
+    shrinks by ``beta1`` each step and after several hundred steps is a subnormal float, which
+    CPUs compute with many times slower: after five generations of the bottle defaults 43 % of
+    the first moments were subnormal and Adam's step took four to six times as long as on normal
+    floats (``docs/benchmarks.md``). Such a moment moves its weight by less than
+    ``lr * below / eps`` (3e-25 at the defaults), under the float32 resolution of any weight
+    larger than 1e-17. At ``beta1 = 0.9`` a moment needs about 175 steps to fall from 1e-30 to a
+    subnormal, so a flush every :data:`FLUSH_EVERY` steps keeps them all normal. Local to this
+    optimizer, unlike ``torch.set_flush_denormal`` (a process-wide flag with no getter)."""
+    flushed = 0
+    with torch.no_grad():
+        for state in adam.state.values():
+            for key in ("exp_avg", "exp_avg_sq"):
+                moment = state.get(key)
+                if moment is None:
+                    continue
+                tiny = moment.abs() < below
+                tiny &= moment != 0
+                flushed += int(tiny.sum())
+                moment.masked_fill_(tiny, 0.0)
+    return flushed
+
 
 class RCNMPOptimizer(BaseOptimizer):
     """Reward-Conditioned Neural Movement Primitives as an ask/tell optimizer (maximizes reward).
@@ -411,6 +444,8 @@ class RCNMPOptimizer(BaseOptimizer):
             self._adam.zero_grad(set_to_none=True)
             total.backward()
             self._adam.step()
+            if FLUSH_EVERY and done % FLUSH_EVERY == 0:
+                flush_tiny_moments(self._adam)
             if tolerance is None:
                 continue
             window = window + total.detach()
