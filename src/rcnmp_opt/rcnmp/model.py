@@ -254,7 +254,7 @@ class RCNMP(nn.Module):
         z = mu + torch.exp(0.5 * logvar) * eps  # reparameterization
         phi = None
         if self.decoder_basis and horizon is not None and batch.target_index is not None:
-            phi = self.grid_basis(horizon, mu.device, mu.dtype)[batch.target_index]
+            phi = take_rows(self.grid_basis(horizon, mu.device, mu.dtype), batch.target_index)
         mean, std = self.decode(z, batch.target_t, batch.reward, phi)
         nll = 0.5 * (((batch.target_y - mean) / std) ** 2) + torch.log(std) + _HALF_LOG_2PI
         nll = nll.sum(-1).mean(-1)  # (B,): per target point, summed over dimensions
@@ -266,12 +266,23 @@ class RCNMP(nn.Module):
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
+_BUMP_FLOOR = 1e-30
+"""Bump values below this are exactly zero (:func:`_bumps`)."""
+
+
 def _bumps(x: torch.Tensor, n: int) -> torch.Tensor:
     """``n >= 2`` Gaussian bumps of ``x`` (..., 1), centres evenly on [0, 1] and width their
     spacing -> (..., n). Computed on the fly, not stored: a buffer would be left uninitialized
-    by ``to_empty``."""
+    by ``to_empty``.
+
+    Values below :data:`_BUMP_FLOOR` are set to zero: 13 to 14 widths from a centre a bump is
+    a subnormal float, which the CPU multiplies many times slower (4 % of the 32-bump basis on
+    200 time points, and the batched product of the basis decoder took ten times as long with
+    them, ``docs/benchmarks.md``). Every row holds a bump of at least 0.88 (the nearest
+    centre), so zeroing the tiny ones changes no float32 result the network computes from them."""
     centres = torch.linspace(0.0, 1.0, n, device=x.device, dtype=x.dtype)
-    return torch.exp(-0.5 * ((x - centres) * (n - 1)) ** 2)
+    bumps = torch.exp(-0.5 * ((x - centres) * (n - 1)) ** 2)
+    return bumps.masked_fill(bumps < _BUMP_FLOOR, 0.0)
 
 
 def _with_bumps(x: torch.Tensor, n: int) -> torch.Tensor:
@@ -289,6 +300,17 @@ def init_weights(module: nn.Module, generator: torch.Generator) -> None:
                 bound = 1.0 / math.sqrt(m.in_features)
                 m.weight.copy_(torch.rand(m.weight.shape, generator=generator) * 2 - 1).mul_(bound)
                 m.bias.copy_(torch.rand(m.bias.shape, generator=generator) * 2 - 1).mul_(bound)
+
+
+def take_rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``x[index]`` for an integer ``index`` of any shape, by ``index_select`` (the same values;
+    PyTorch's advanced indexing took two to five times as long on these small tensors)."""
+    return x.index_select(0, index.reshape(-1)).view(*index.shape, *x.shape[1:])
+
+
+def _along_time(traj: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``traj[b, index[b, j]]`` (B, n, d) of ``traj`` (B, T, d) and ``index`` (B, n)."""
+    return traj.gather(1, index[..., None].expand(-1, -1, traj.shape[-1]))
 
 
 def sample_batch(
@@ -321,7 +343,7 @@ def sample_batch(
     else:
         idx = torch.multinomial(weights, batch_size, replacement=True, generator=generator)
     times = torch.linspace(0.0, 1.0, T, dtype=trajectories.dtype)
-    traj = trajectories[idx]  # (B, T, d)
+    traj = trajectories.index_select(0, idx)  # (B, T, d)
     obs_idx = torch.randint(T, (batch_size, obs_max), generator=generator)
     n_obs = torch.randint(1, obs_max + 1, (batch_size, 1), generator=generator)
     obs_mask = (torch.arange(obs_max)[None, :] < n_obs).to(trajectories.dtype)
@@ -329,13 +351,12 @@ def sample_batch(
         tgt_idx = torch.arange(T).expand(batch_size, T)
     else:
         tgt_idx = torch.randint(T, (batch_size, n_targets), generator=generator)
-    rows = torch.arange(batch_size)[:, None]
     return TrainingBatch(
-        obs_t=times[obs_idx][..., None],
-        obs_y=traj[rows, obs_idx],
+        obs_t=take_rows(times, obs_idx)[..., None],
+        obs_y=_along_time(traj, obs_idx),
         obs_mask=obs_mask,
-        reward=rewards[idx][:, None],
-        target_t=times[tgt_idx][..., None],
-        target_y=traj[rows, tgt_idx],
+        reward=take_rows(rewards, idx)[:, None],
+        target_t=take_rows(times, tgt_idx)[..., None],
+        target_y=_along_time(traj, tgt_idx),
         target_index=tgt_idx,
     )
