@@ -10,11 +10,12 @@ training loss (the model must still fit).
 
 ``--set KEY=VALUE`` (repeatable; VALUE as JSON, else a string) changes a config field, and then
 the default configuration is timed too, alternating generation by generation on the same
-machine, so the two medians and their ratio come from one run. ``--reference no-flush`` times
-the defaults against themselves with the Adam moments' flush off (``FLUSH_EVERY = None``: the
-code before it, subnormal moments and all).
+machine, so the two medians and their ratio come from one run. ``--reference subnormal`` times
+the defaults against themselves with subnormal floats left in, as the code computed before it
+kept them out: no flush of tiny Adam moments (``FLUSH_EVERY = None``) and no floor on the
+model's Gaussian bumps (``_BUMP_FLOOR = 0``); the numbers are the same, only the time differs.
 
-    .venv/bin/python benchmarks/bench_optimizer.py --reference no-flush
+    .venv/bin/python benchmarks/bench_optimizer.py --reference subnormal
 
 Target (docs/benchmarks.md): a median of 0.3 s or less per generation of 40 on 2 CPU cores
 (1.0 s before), without losing the fit: compare the final NLL with the defaults'.
@@ -33,6 +34,7 @@ import numpy as np
 import torch
 
 import rcnmp_opt  # noqa: F401  (registers the environments)
+import rcnmp_opt.rcnmp.model as model_module
 import rcnmp_opt.rcnmp.optimizer as rcnmp_module
 from rcnmp_opt import RCNMPOptimizer
 
@@ -44,8 +46,8 @@ def _value(text: str) -> object:
         return text
 
 
-def _generation(opt: RCNMPOptimizer, env: gym.Env, flush: int | None) -> float:
-    rcnmp_module.FLUSH_EVERY = flush
+def _generation(opt: RCNMPOptimizer, env: gym.Env, guards: tuple[int | None, float]) -> float:
+    rcnmp_module.FLUSH_EVERY, model_module._BUMP_FLOOR = guards
     start = time.perf_counter()
     cands = opt.ask()
     ask_done = time.perf_counter()
@@ -65,9 +67,9 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument(
         "--reference",
-        choices=("defaults", "no-flush"),
+        choices=("defaults", "subnormal"),
         default="defaults",
-        help="what --set is compared with; no-flush: the defaults without the moments' flush",
+        help="what --set is compared with; subnormal: the defaults with subnormal floats left in",
     )
     args = parser.parse_args()
     overrides = {}
@@ -79,19 +81,19 @@ def main() -> None:
 
     env = gym.make("rcnmp/BottlePassing2D-v0")
     size = {"population_size": args.population}
-    flush, ref_flush = rcnmp_module.FLUSH_EVERY, rcnmp_module.FLUSH_EVERY
-    if args.reference == "no-flush":
-        ref_flush = None
+    guards = ref_guards = (rcnmp_module.FLUSH_EVERY, model_module._BUMP_FLOOR)
+    if args.reference == "subnormal":
+        ref_guards = (None, 0.0)
     opt = RCNMPOptimizer.from_env(env, seed=args.seed, **{**size, **overrides})
     compared = overrides or args.reference != "defaults"
     ref = RCNMPOptimizer.from_env(env, seed=args.seed, **size) if compared else None
-    ref_name = "defaults" if args.reference == "defaults" else "defaults without the flush"
+    ref_name = "defaults" if args.reference == "defaults" else "with subnormals"
     c = opt.config
     times, ref_times, fits, steps = [], [], [], []
     for _ in range(args.generations):
-        t = _generation(opt, env, flush)
+        t = _generation(opt, env, guards)
         if ref is not None:
-            t_ref = _generation(ref, env, ref_flush)
+            t_ref = _generation(ref, env, ref_guards)
         if opt.generation > 1:  # generation 0 trains from scratch with train_steps_first
             times.append(t)
             steps.append(opt.last_train_steps)
@@ -130,7 +132,7 @@ def main() -> None:
     )
     if ref is not None:
         r = ref.last_loss
-        print(f"{ref_name}' final training loss: {r['loss']:.3f} (NLL per point {r['nll']:.3f})")
+        print(f"final training loss, {ref_name}: {r['loss']:.3f} (NLL per point {r['nll']:.3f})")
     print(f"target 0.3 s (1.0 s before): {'met' if med <= 0.3 else 'MISSED'}")
 
 

@@ -61,7 +61,7 @@ REFINE_ORIGIN = "best+mutation"
 
 FLUSH_EVERY: int | None = 50
 """Adam steps between two :func:`flush_tiny_moments` calls of a training (None: never, which
-``benchmarks/bench_optimizer.py --reference no-flush`` times)."""
+``benchmarks/bench_optimizer.py --reference subnormal`` times)."""
 
 TINY_MOMENT = 1e-30
 """Adam moments smaller than this in magnitude are set to zero (:func:`flush_tiny_moments`)."""
