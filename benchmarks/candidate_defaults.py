@@ -16,6 +16,15 @@ under ``<out>/runs/<family>/rcnmp/default/``), reused when they exist.
 
 ``rel:X`` is X times the family's action range (:func:`protocol.action_range`). Writes
 ``<results>/<name>.md`` (default ``benchmarks/results/candidates/``).
+
+With two to four tuning instances a family, a change of 0.01 on the bottle tasks is within the
+noise of one candidate run. ``--split screen`` judges the candidate on a screening split
+instead: the first ``--instances`` seeds of :data:`SCREEN` of every family (default 6), disjoint
+from its tuning and test seeds, so a candidate can be screened on more instances than the
+tuning split has without touching the test split. Writes ``<results>/<name>-screen.md``.
+
+    .venv/bin/python benchmarks/candidate_defaults.py --jobs 2 --split screen --instances 6 \
+        --set train_stop_tolerance=0.1
 """
 
 from __future__ import annotations
@@ -65,18 +74,40 @@ def verdict(candidate: Sequence[float], defaults: Sequence[float]) -> str:
     return _verdict(summary(candidate), summary(defaults))
 
 
+SCREEN = tuple(range(200, 220))
+"""Seeds of the screening split (``--split screen``): no family tunes or tests on them."""
+
+
+def split_seeds(family: str, split: str, instances: int) -> tuple[int, ...]:
+    """The family's instances a candidate is judged on: its tuning split, or the first
+    ``instances`` screening seeds (never a test seed)."""
+    f = FAMILIES[family]
+    if split == "tune":
+        return f.tune
+    if not 1 <= instances <= len(SCREEN):
+        raise SystemExit(f"--instances must be between 1 and {len(SCREEN)}, got {instances}")
+    seeds = SCREEN[:instances]
+    assert not set(seeds) & (set(f.tune) | set(f.test)), family
+    return seeds
+
+
 def plan(
-    families: Sequence[str], relative: dict[str, Any], out: Path
+    families: Sequence[str],
+    relative: dict[str, Any],
+    out: Path,
+    split: str = "tune",
+    instances: int = 6,
 ) -> tuple[dict[str, dict[str, Any]], list[tuple[str, Job]]]:
     """Per family the candidate's absolute settings, and every run: the defaults and the
-    candidate on each instance of the family's tuning split (never its test split)."""
+    candidate on each instance of the family's tuning (or screening) split, never its test
+    split."""
     jobs, chosen = [], {}
     for family in families:
         f = FAMILIES[family]
         settings = resolve(relative, action_range(f.env, f.kwargs(f.tune[0])))
         chosen[family] = settings
         for kind, s in (("default", {}), ("candidate", settings)):
-            for seed in f.tune:
+            for seed in split_seeds(family, split, instances):
                 jobs.append((f"{family}|{kind}", _job(family, f, "rcnmp", s, seed, _tag(s), out)))
     return chosen, jobs
 
@@ -95,26 +126,36 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--keep", action="store_true", help="reuse runs made by other package code")
     p.add_argument("--out", default="benchmarks/results/protocol", help="the protocol's folder")
     p.add_argument("--results", default="benchmarks/results/candidates")
+    p.add_argument(
+        "--split", choices=("tune", "screen"), default="tune", help="instances judged on"
+    )
+    p.add_argument("--instances", type=int, default=6, help="screening instances a family")
     args = p.parse_args(argv)
     families = names_in(args.families, FAMILIES, "families")
     relative = parse_settings(args.set)
-    chosen, jobs = plan(families, relative, Path(args.out))
-    print(f"{len(jobs)} runs on the tuning split of {len(families)} families", flush=True)
+    chosen, jobs = plan(families, relative, Path(args.out), args.split, args.instances)
+    where = "tuning" if args.split == "tune" else "screening"
+    print(f"{len(jobs)} runs on the {where} split of {len(families)} families", flush=True)
     start = time.perf_counter()
     rows = run_jobs(jobs, describe=_describe, parallel=args.jobs, keep=args.keep)
     wall = time.perf_counter() - start
     for row, (_, job) in zip(rows, jobs, strict=True):
         row["per_generation"] = _per_generation(job.out)
     name = args.name or "-".join(a.replace("=", "-") for a in args.set)
+    instances = (
+        "the protocol's tuning instances only"
+        if args.split == "tune"
+        else f"screening instances (seeds {SCREEN[0]} on; neither tuning nor test instances)"
+    )
     lines = [
-        f"# Candidate default `{name}` on the tuning split",
+        f"# Candidate default `{name}` on the {where} split",
         "",
         f"`{command_line('candidate_defaults.py', argv)}`: {len(rows)} runs, "
         f"{sum(not r['reused'] for r in rows)} run now, {wall / 60:.1f} min. {machine_line()}.",
         "",
         "RC-NMP+ with its defaults against the defaults with "
         + ", ".join(f"`{k}={v}`" for k, v in relative.items())
-        + " (relative values resolved per family), on the protocol's tuning instances only. "
+        + f" (relative values resolved per family), on {instances}. "
         "Best reward at the budget, mean ± standard error; wins: instances where the candidate's "
         "best reward is higher; optimizer seconds per generation.",
         "",
@@ -147,7 +188,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     text = "\n".join(lines)
     results = Path(args.results)
     results.mkdir(parents=True, exist_ok=True)
-    (results / f"{name}.md").write_text(text)
+    (results / f"{name}{'' if args.split == 'tune' else '-screen'}.md").write_text(text)
     print()
     print(text, end="")
     return 0

@@ -25,6 +25,8 @@ resumed when killed: ``docs/benchmarks.md``). Writes ``summary.md``, ``summary.c
     .venv/bin/python benchmarks/paper_original_budget.py --jobs 2 --variants lr-1e-4,all-targets \
         --variant-seeds 0 --variant-tasks 4
     .venv/bin/python benchmarks/paper_original_budget.py --jobs 2 --reseed 1,2,5,8 --reseeds 2
+    .venv/bin/python benchmarks/paper_original_budget.py --jobs 2 --variants literal \
+        --variant-seeds 0 --variant-tasks 4     # single-sample steps: about 30 min a run
 
 ``--reseed`` runs two-point tasks again with the task fixed and other optimizer seeds.
 """
@@ -84,16 +86,20 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "posterior-var-1": {"posterior_variance_add": 1.0},
     "posterior-var-0": {"posterior_variance_add": 0.0},
     "curve-distance": {"env": {"distance": "curve"}},
+    "literal": {"training": "literal"},
 }
-"""One-at-a-time changes to the original-budget preset (``--variants``), by name: settings, or
+"""One-at-a-time changes to the original-budget preset (``--variants``), by name: settings,
 under ``"env"`` the task's keyword arguments (``curve-distance``: the via-point reward read as
-the distance to the trajectory's graph, ``docs/environments.md``)."""
+the distance to the trajectory's graph, ``docs/environments.md``), or under ``"training"`` the
+preset's training budget (``literal``: the notebooks' single-sample Adam steps at 1e-4, the same
+samples per generation as ``original``)."""
 
 
-def _variant(name: str) -> tuple[dict[str, Any], dict[str, Any]]:
-    """A variant's settings and environment keyword arguments."""
+def _variant(name: str) -> tuple[dict[str, Any], dict[str, Any], str]:
+    """A variant's settings, environment keyword arguments and training budget."""
     v = dict(VARIANTS[name])
-    return {k: x for k, x in v.items() if k != "env"}, dict(v.get("env", {}))
+    settings = {k: x for k, x in v.items() if k not in ("env", "training")}
+    return settings, dict(v.get("env", {})), str(v.get("training", "original"))
 
 
 def _jobs(
@@ -106,8 +112,8 @@ def _jobs(
         for s in range(args.seeds)
     ]
     for name in variants:
-        settings, env = _variant(name)
-        m = Method(f"original budget, {name}", "rcnmp", settings, preset="paper-original")
+        settings, env, training = _variant(name)
+        m = Method(f"original budget, {name}", "rcnmp", settings, preset=f"paper-{training}")
         ivc += [
             (
                 f"original+{name}",
@@ -125,9 +131,9 @@ def _jobs(
         for k in range(args.tasks)
     ]
     for name in variants:  # two points: where the paper reports "perfect trajectories"
-        settings, env = _variant(name)
+        settings, env, training = _variant(name)
         m = Method(
-            f"original budget, {name}", "rcnmp", settings, preset="via_points_paper-original"
+            f"original budget, {name}", "rcnmp", settings, preset=f"via_points_paper-{training}"
         )
         ivb += [
             (

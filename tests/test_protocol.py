@@ -122,3 +122,12 @@ def test_a_candidate_default_is_judged_on_the_tuning_split_only(tmp_path: Path) 
     assert cand.verdict([0.0, 1.0], [0.1, 1.1]) == "level"
     with pytest.raises(SystemExit, match="KEY=VALUE"):
         cand.parse_settings(["train_steps"])
+    # The screening split: more instances, none of them a tuning or test instance.
+    _, screen = cand.plan(families, relative, tmp_path, split="screen", instances=6)
+    for name in families:
+        f = cand.FAMILIES[name]
+        seeds = [job.seed for key, job in screen if key.startswith(f"{name}|")]
+        assert sorted(seeds) == sorted(2 * list(cand.SCREEN[:6])), name
+        assert set(seeds).isdisjoint(set(f.tune) | set(f.test))
+    with pytest.raises(SystemExit, match="--instances"):
+        cand.split_seeds("via_points", "screen", 0)
