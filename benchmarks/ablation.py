@@ -74,6 +74,7 @@ CHANGES: dict[str, tuple[str, ...]] = {
     "generations of 20 with early-stopped training": ("population_size", "train_stop_tolerance"),
     "1/5th-rule log-step 2 (via points 1)": ("mutation_adaptation_rate",),
     "elite latents shrinking with the step size": ("elite_latent_adaptation",),
+    "elite-scaled noise knots (bottle only)": ("mutation_shape",),
 }
 
 #: options the defaults leave off, measured switched on

@@ -40,10 +40,12 @@ RANGE = {  # noise in fractions of the action range
     "mutation_min": 0.005,
     "normalize_floor": 0.005,
 }
-EIGHT_KNOTS = {"mutation_knots": 8, "mutation_adaptation_rate": 1.0}  # before 5 knots, rate 2
+ISOTROPIC = {"mutation_shape": "isotropic"}  # the defaults before the elite-scaled knots
+EIGHT_KNOTS = {**ISOTROPIC, "mutation_knots": 8, "mutation_adaptation_rate": 1.0}  # before 5, 2
 SLOW = {**EIGHT_KNOTS, "mutation_adaptation_rate": 0.5, "elite_latent_adaptation": "fixed"}
 VARIANTS: dict[str, dict[str, Any]] = {
     "rcnmp": {},
+    "rcnmp-isotropic": ISOTROPIC,  # the defaults before the elite-scaled knots (12/2026)
     "rcnmp-eight-knots": EIGHT_KNOTS,  # the defaults before 5 knots and log-step 2 (12/2026)
     "rcnmp-slow": SLOW,  # the defaults before the faster step size (12/2026)
     "rcnmp-previous": {**SLOW, "population_size": 40, "train_stop_tolerance": None},  # before
@@ -54,7 +56,6 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "rcnmp-cma": {"refine_fraction": 0.25, "refine_search": "cma"},
     "rcnmp-range-cma": {**RANGE, "refine_fraction": 0.25, "refine_search": "cma"},
     "rcnmp-shape-elite": {"mutation_shape": "elite"},
-    "rcnmp-shape-diagonal": {"mutation_shape": "elite_diagonal"},
     "rcnmp-shape-learned": {"mutation_shape": "learned", "mutation_shape_weight": 0.2},
 }
 

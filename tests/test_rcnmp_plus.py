@@ -239,8 +239,9 @@ def test_elite_shaped_noise_follows_the_elite_and_ignores_units() -> None:
     mm.buffer.add(elite * 1000.0, -np.arange(5.0))
     metres.buffer.add(elite, -np.arange(5.0))
     np.testing.assert_allclose(elite_knot_covariance(mm), elite_knot_covariance(metres), atol=1e-9)
-    # isotropic (the default), or an elite that do not differ: independent knots, same draws
-    for other in (_with_elite(elite), _with_elite(np.ones((5, 60, 2)), mutation_shape="elite")):
+    # isotropic (the paper), or an elite that do not differ: independent knots, same draws
+    isotropic = _with_elite(elite, mutation_shape="isotropic")
+    for other in (isotropic, _with_elite(np.ones((5, 60, 2)), mutation_shape="elite")):
         assert other.noise_shape.factor(other) is None
 
 

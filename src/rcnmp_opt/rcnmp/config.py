@@ -263,8 +263,8 @@ class MutationSettings(SettingsGroup):
     """Noise follows the paper's schedule, or Rechenberg's 1/5th success rule."""
     adaptation_rate: float = 2.0
     """Log-step of the 1/5th rule when every candidate succeeds (minus a quarter: none does)."""
-    shape: Literal["isotropic", "elite", "elite_diagonal", "learned"] = "isotropic"
-    """Knots independent, correlated as the elite differ (or only scaled so), or learned."""
+    shape: Literal["isotropic", "elite", "elite_diagonal", "learned"] = "elite_diagonal"
+    """Knots independent (paper), correlated as the elite differ (or only scaled so), or learned."""
     shape_weight: float = 0.5
     """The elite's share in the knots' covariance, or each generation's share in the learned."""
     knots: int = 5
@@ -448,6 +448,7 @@ _PAPER: dict[str, Any] = dict(
     mutation_min=0.01,
     mutation_knots=20,
     mutation_degree=5,
+    mutation_shape="isotropic",
     initial_noise=None,
     initial_knots=None,
     replay_keep_last=10,
@@ -494,6 +495,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "initial_knots": 8,
         "train_stop_tolerance": None,
         "mutation_adaptation_rate": 1.0,  # the log-step these settings were judged with
+        "mutation_shape": "isotropic",  # the noise these settings were judged with
     },
     "via_points_paper": {**_PAPER, **_VIA_POINTS},
 }
@@ -534,5 +536,6 @@ RCNMPConfig.presets = PRESETS
 RCNMPConfig.before_added = {  # settings added off, then made the default
     "train_stop_tolerance": None,
     "elite_latent_adaptation": "fixed",
+    "mutation_shape": "isotropic",
 }
 RCNMPConfig.family_presets = {"via_points": "via_points"}
