@@ -4,8 +4,9 @@ Run once on the code before a refactor that must not change behaviour (it was ru
 9d0c94b, before the architecture rework); ``tests/test_golden.py`` then asserts that the code
 proposes the same candidates. Run again only when a default changes on purpose (RC-NMP+'s
 population of 20 and early-stopped training, later its 5 noise knots and log-step 2, then its
-elite-scaled noise knots: only the ``rcnmp-default`` case changed each time). Each case: an optimizer made with ``from_env`` on a
-registered task with a fixed seed, three ask/tell generations with the task's own rewards.
+elite-scaled noise knots: only the ``rcnmp-default`` case changed each time). Each case: an
+optimizer made with ``from_env`` on a registered task with a fixed seed, three ask/tell
+generations with the task's own rewards.
 Stored per case and generation: the SHA-256 of the candidates' float64 bytes (bit-identity) and
 every 10th time point of every candidate (to show how far apart they are when the hash differs).
 
