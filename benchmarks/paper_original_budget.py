@@ -26,7 +26,7 @@ resumed when killed: ``docs/benchmarks.md``). Writes ``summary.md``, ``summary.c
         --variant-seeds 0 --variant-tasks 4
     .venv/bin/python benchmarks/paper_original_budget.py --jobs 2 --reseed 1,2,5,8 --reseeds 2
     .venv/bin/python benchmarks/paper_original_budget.py --jobs 2 --variants literal \
-        --variant-seeds 0 --variant-tasks 4     # single-sample steps: about 30 min a run
+        --variant-seeds 0 --variant-tasks 4     # single-sample steps: 43 min a run, 2 tasks
 
 ``--reseed`` runs two-point tasks again with the task fixed and other optimizer seeds.
 """
@@ -86,20 +86,27 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "posterior-var-1": {"posterior_variance_add": 1.0},
     "posterior-var-0": {"posterior_variance_add": 0.0},
     "curve-distance": {"env": {"distance": "curve"}},
-    "literal": {"training": "literal"},
+    "literal": {"training": "literal", "tasks": 2},
 }
 """One-at-a-time changes to the original-budget preset (``--variants``), by name: settings,
 under ``"env"`` the task's keyword arguments (``curve-distance``: the via-point reward read as
 the distance to the trajectory's graph, ``docs/environments.md``), or under ``"training"`` the
 preset's training budget (``literal``: the notebooks' single-sample Adam steps at 1e-4, the same
-samples per generation as ``original``)."""
+samples per generation as ``original``); ``"tasks"`` caps the variant's IV.B tasks below
+``--variant-tasks`` (``literal``: 2, since a run takes 43 minutes on the 2-core CPU)."""
 
 
 def _variant(name: str) -> tuple[dict[str, Any], dict[str, Any], str]:
     """A variant's settings, environment keyword arguments and training budget."""
     v = dict(VARIANTS[name])
-    settings = {k: x for k, x in v.items() if k not in ("env", "training")}
+    settings = {k: x for k, x in v.items() if k not in ("env", "training", "tasks")}
     return settings, dict(v.get("env", {})), str(v.get("training", "original"))
+
+
+def _variant_tasks(name: str, args: argparse.Namespace) -> int:
+    """How many two-point IV.B tasks the variant runs."""
+    cap = int(VARIANTS[name].get("tasks", args.variant_tasks))
+    return min(args.tasks, args.variant_tasks, cap)
 
 
 def _jobs(
@@ -146,7 +153,7 @@ def _jobs(
                     {"n_points": 2, **env},
                 ),
             )
-            for k in range(min(args.tasks, args.variant_tasks))
+            for k in range(_variant_tasks(name, args))
         ]
     return ivc, ivb
 
