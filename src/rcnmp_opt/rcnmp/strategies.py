@@ -423,11 +423,12 @@ class IsotropicShape(_Stateless):
 
 @dataclass
 class EliteShape(_Stateless):
-    """Knots correlated as the elite differ (RC-NMP+ option): covariance ``(1 - c) I + c C``
+    """Knots correlated as the elite differ (RC-NMP+): covariance ``(1 - c) I + c C``
     with ``C`` :func:`elite_knot_covariance` and ``c`` the mutation's ``shape_weight``; its
     trace stays ``K*d``, so the step size still sets the mean variance of a knot. The noise
     goes mostly along the directions in which the good trajectories differ, with no state of
-    its own. ``diagonal``: only each knot's own variance (``"elite_diagonal"``)."""
+    its own. ``diagonal``: only each knot's own variance (``"elite_diagonal"``, the default;
+    the full covariance is an option)."""
 
     settings: MutationSettings
     diagonal: bool = False
