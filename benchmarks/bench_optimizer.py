@@ -13,7 +13,7 @@ the default configuration is timed too, alternating generation by generation on 
 machine, so the two medians and their ratio come from one run. ``--reference subnormal`` times
 the defaults against themselves with subnormal floats left in, as the code computed before it
 kept them out: no flush of tiny Adam moments (``FLUSH_EVERY = None``) and no floor on the
-model's Gaussian bumps (``_BUMP_FLOOR = 0``); the numbers are the same, only the time differs.
+model's Gaussian bumps (``BUMP_FLOOR = 0``); the numbers are the same, only the time differs.
 
     .venv/bin/python benchmarks/bench_optimizer.py --reference subnormal
 
@@ -47,7 +47,7 @@ def _value(text: str) -> object:
 
 
 def _generation(opt: RCNMPOptimizer, env: gym.Env, guards: tuple[int | None, float]) -> float:
-    rcnmp_module.FLUSH_EVERY, model_module._BUMP_FLOOR = guards
+    rcnmp_module.FLUSH_EVERY, model_module.BUMP_FLOOR = guards
     start = time.perf_counter()
     cands = opt.ask()
     ask_done = time.perf_counter()
@@ -81,7 +81,7 @@ def main() -> None:
 
     env = gym.make("rcnmp/BottlePassing2D-v0")
     size = {"population_size": args.population}
-    guards = ref_guards = (rcnmp_module.FLUSH_EVERY, model_module._BUMP_FLOOR)
+    guards = ref_guards = (rcnmp_module.FLUSH_EVERY, model_module.BUMP_FLOOR)
     if args.reference == "subnormal":
         ref_guards = (None, 0.0)
     opt = RCNMPOptimizer.from_env(env, seed=args.seed, **{**size, **overrides})

@@ -266,7 +266,7 @@ class RCNMP(nn.Module):
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
-_BUMP_FLOOR = 1e-30
+BUMP_FLOOR = 1e-30
 """Bump values below this are exactly zero (:func:`_bumps`)."""
 
 
@@ -275,14 +275,14 @@ def _bumps(x: torch.Tensor, n: int) -> torch.Tensor:
     spacing -> (..., n). Computed on the fly, not stored: a buffer would be left uninitialized
     by ``to_empty``.
 
-    Values below :data:`_BUMP_FLOOR` are set to zero: 13 to 14 widths from a centre a bump is
+    Values below :data:`BUMP_FLOOR` are set to zero: 13 to 14 widths from a centre a bump is
     a subnormal float, which the CPU multiplies many times slower (4 % of the 32-bump basis on
     200 time points, and the batched product of the basis decoder took ten times as long with
     them, ``docs/benchmarks.md``). Every row holds a bump of at least 0.88 (the nearest
     centre), so zeroing the tiny ones changes no float32 result the network computes from them."""
     centres = torch.linspace(0.0, 1.0, n, device=x.device, dtype=x.dtype)
     bumps = torch.exp(-0.5 * ((x - centres) * (n - 1)) ** 2)
-    return bumps.masked_fill(bumps < _BUMP_FLOOR, 0.0)
+    return bumps.masked_fill(bumps < BUMP_FLOOR, 0.0)
 
 
 def _with_bumps(x: torch.Tensor, n: int) -> torch.Tensor:
