@@ -22,9 +22,18 @@ noise of one candidate run. ``--split screen`` judges the candidate on a screeni
 instead: the first ``--instances`` seeds of :data:`SCREEN` of every family (default 6), disjoint
 from its tuning and test seeds, so a candidate can be screened on more instances than the
 tuning split has without touching the test split. Writes ``<results>/<name>-screen.md``.
+``--split both`` pools the tuning and the screening instances (``<name>-both.md``).
+``--user-tasks N`` adds the two tasks in a user's units of ``benchmarks/user_tasks.py`` (the
+3-link arm in radians, Reacher's open-loop torques), N runs each from seed 200 on, where the
+package's families may not say what a user's task does.
 
     .venv/bin/python benchmarks/candidate_defaults.py --jobs 2 --split screen --instances 6 \
         --set train_stop_tolerance=0.1
+
+Each table also judges the candidate instance by instance (:func:`paired_verdict`): both
+settings run on the same instances with the same seeds, so the mean of their differences, with
+its own standard error, tells a small consistent change from noise that the unpaired verdict
+(two means, each with its spread over instances) calls level.
 """
 
 from __future__ import annotations
@@ -39,6 +48,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import user_tasks
 from _common import Job, command_line, machine_line, names_in, run_jobs, standard_error
 from protocol import FAMILIES, _describe, _job, _tag, _verdict, action_range, resolve
 
@@ -74,16 +84,28 @@ def verdict(candidate: Sequence[float], defaults: Sequence[float]) -> str:
     return _verdict(summary(candidate), summary(defaults))
 
 
+def paired_verdict(candidate: Sequence[float], defaults: Sequence[float]) -> str:
+    """``ahead``, ``behind`` or ``level`` on the differences instance by instance: level when
+    their mean is within its standard error (or there is only one instance)."""
+    diff = np.asarray(candidate, float) - np.asarray(defaults, float)
+    if len(diff) < 2:
+        return "level"
+    mean, se = float(diff.mean()), standard_error(list(diff))
+    return "level" if abs(mean) <= se else ("ahead" if mean > 0 else "behind")
+
+
 SCREEN = tuple(range(200, 220))
 """Seeds of the screening split (``--split screen``): no family tunes or tests on them."""
 
 
 def split_seeds(family: str, split: str, instances: int) -> tuple[int, ...]:
-    """The family's instances a candidate is judged on: its tuning split, or the first
-    ``instances`` screening seeds (never a test seed)."""
+    """The family's instances a candidate is judged on: its tuning split, the first
+    ``instances`` screening seeds, or both (never a test seed)."""
     f = FAMILIES[family]
     if split == "tune":
         return f.tune
+    if split == "both":
+        return (*f.tune, *split_seeds(family, "screen", instances))
     if not 1 <= instances <= len(SCREEN):
         raise SystemExit(f"--instances must be between 1 and {len(SCREEN)}, got {instances}")
     seeds = SCREEN[:instances]
@@ -112,6 +134,51 @@ def plan(
     return chosen, jobs
 
 
+USER_TASKS = ("arm", "reacher")
+"""The tasks of ``benchmarks/user_tasks.py`` that ``--user-tasks`` adds."""
+
+
+def _user_run(item: tuple[str, str, int, dict[str, Any]]) -> dict[str, Any]:
+    task, kind, seed, settings = item
+    user_tasks.register_my_tasks()
+    best, seconds = user_tasks.run(task, "rcnmp", seed, USER_BUDGET, settings)
+    return {"key": f"user:{task}|{kind}", "seed": seed, "best_reward": best, "seconds": seconds}
+
+
+USER_BUDGET = 400
+"""Rollouts of a user-task run (as ``benchmarks/user_tasks.py``)."""
+
+
+def user_runs(relative: dict[str, Any], n: int, jobs: int) -> list[dict[str, Any]]:
+    """The defaults and the candidate on each user task, seeds ``SCREEN[:n]``; rows as the
+    families' (no per-generation time: ``per_generation`` is NaN)."""
+    if not 0 <= n <= len(SCREEN):
+        raise SystemExit(f"--user-tasks must be between 0 and {len(SCREEN)}, got {n}")
+    user_tasks.register_my_tasks()
+    items = []
+    for task in USER_TASKS:
+        settings = resolve(relative, user_tasks.action_range(task))
+        items += [(task, kind, seed, s) for kind, s in (("default", {}), ("candidate", settings))
+                  for seed in SCREEN[:n]]  # fmt: skip
+    if not items:
+        return []
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
+        rows = []
+        for row in pool.map(_user_run, items):
+            print(f"{row['key']} seed {row['seed']}: best {row['best_reward']:.4f} "
+                  f"({row['seconds']:.1f} s)", flush=True)  # fmt: skip
+            rows.append({**row, "per_generation": float("nan"), "reused": False})
+    return rows
+
+
+def _seconds(rows: Sequence[dict[str, Any]]) -> str:
+    """The median optimizer seconds a generation, or a dash (user tasks do not record it)."""
+    values = [r["per_generation"] for r in rows if not np.isnan(r["per_generation"])]
+    return f"{statistics.median(values):.2f}" if values else "—"
+
+
 def _per_generation(out: str) -> float:
     run = load_run(out, population=False)
     return float(run.history[-1].get("optimizer_time") or 0.0) / max(len(run.history), 1)
@@ -127,26 +194,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", default="benchmarks/results/protocol", help="the protocol's folder")
     p.add_argument("--results", default="benchmarks/results/candidates")
     p.add_argument(
-        "--split", choices=("tune", "screen"), default="tune", help="instances judged on"
+        "--split", choices=("tune", "screen", "both"), default="tune", help="instances judged on"
     )
     p.add_argument("--instances", type=int, default=6, help="screening instances a family")
+    p.add_argument("--user-tasks", type=int, default=0, help="runs on each user task (default 0)")
     args = p.parse_args(argv)
     families = names_in(args.families, FAMILIES, "families")
     relative = parse_settings(args.set)
     chosen, jobs = plan(families, relative, Path(args.out), args.split, args.instances)
-    where = "tuning" if args.split == "tune" else "screening"
+    where = {"tune": "tuning", "screen": "screening", "both": "tuning + screening"}[args.split]
     print(f"{len(jobs)} runs on the {where} split of {len(families)} families", flush=True)
     start = time.perf_counter()
     rows = run_jobs(jobs, describe=_describe, parallel=args.jobs, keep=args.keep)
-    wall = time.perf_counter() - start
     for row, (_, job) in zip(rows, jobs, strict=True):
         row["per_generation"] = _per_generation(job.out)
+    rows += user_runs(relative, args.user_tasks, args.jobs)
+    wall = time.perf_counter() - start
+    judged = families + [f"user:{t}" for t in USER_TASKS if args.user_tasks]
     name = args.name or "-".join(a.replace("=", "-") for a in args.set)
-    instances = (
-        "the protocol's tuning instances only"
-        if args.split == "tune"
-        else f"screening instances (seeds {SCREEN[0]} on; neither tuning nor test instances)"
-    )
+    screening = f"screening instances (seeds {SCREEN[0]} on; neither tuning nor test instances)"
+    instances = {
+        "tune": "the protocol's tuning instances only",
+        "screen": screening,
+        "both": f"the protocol's tuning instances and {args.instances} {screening}",
+    }[args.split]
     lines = [
         f"# Candidate default `{name}` on the {where} split",
         "",
@@ -157,38 +228,44 @@ def main(argv: Sequence[str] | None = None) -> int:
         + ", ".join(f"`{k}={v}`" for k, v in relative.items())
         + f" (relative values resolved per family), on {instances}. "
         "Best reward at the budget, mean ± standard error; wins: instances where the candidate's "
-        "best reward is higher; optimizer seconds per generation.",
+        "best reward is higher; paired: the mean difference instance by instance (candidate - "
+        "defaults) ± its standard error, and its verdict; optimizer seconds per generation.",
         "",
-        "| family | instances | defaults | candidate | verdict | wins | s/gen defaults | "
-        "s/gen candidate |",
-        "|---|---:|---|---|---|---:|---:|---:|",
+        "| family | instances | defaults | candidate | verdict | wins | paired | paired verdict "
+        "| s/gen defaults | s/gen candidate |",
+        "|---|---:|---|---|---|---:|---|---|---:|---:|",
     ]
     counts = {"ahead": 0, "level": 0, "behind": 0}
-    for family in families:
+    paired_counts = dict(counts)
+    for family in judged:
         d = [r for r in rows if r["key"] == f"{family}|default"]
         c = [r for r in rows if r["key"] == f"{family}|candidate"]
         db, cb = [r["best_reward"] for r in d], [r["best_reward"] for r in c]
         v = verdict(cb, db)
         counts[v] += 1
         wins = sum(x > y for x, y in zip(cb, db, strict=True))
+        pv = paired_verdict(cb, db)
+        paired_counts[pv] += 1
+        diff = [x - y for x, y in zip(cb, db, strict=True)]
         lines.append(
             f"| {family} | {len(d)} | {np.mean(db):.4g} ± {standard_error(db):.2g} | "
             f"{np.mean(cb):.4g} ± {standard_error(cb):.2g} | {v} | {wins}/{len(d)} | "
-            f"{statistics.median(r['per_generation'] for r in d):.2f} | "
-            f"{statistics.median(r['per_generation'] for r in c):.2f} |"
+            f"{np.mean(diff):+.3g} ± {standard_error(diff):.2g} | {pv} | "
+            f"{_seconds(d)} | {_seconds(c)} |"
         )
     lines += [
         "",
         f"Ahead on {counts['ahead']}, level on {counts['level']}, behind on {counts['behind']} "
-        f"of {len(families)} families. Settings per family: "
-        + "; ".join(f"{k} {v}" for k, v in chosen.items())
-        + ".",
+        f"of {len(judged)} families and user tasks; paired: ahead on {paired_counts['ahead']}, "
+        f"level on {paired_counts['level']}, behind on {paired_counts['behind']}. Settings per "
+        "family: " + "; ".join(f"{k} {v}" for k, v in chosen.items()) + ".",
         "",
     ]
     text = "\n".join(lines)
     results = Path(args.results)
     results.mkdir(parents=True, exist_ok=True)
-    (results / f"{name}{'' if args.split == 'tune' else '-screen'}.md").write_text(text)
+    suffix = {"tune": "", "screen": "-screen", "both": "-both"}[args.split]
+    (results / f"{name}{suffix}.md").write_text(text)
     print()
     print(text, end="")
     return 0

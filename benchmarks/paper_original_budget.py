@@ -15,16 +15,20 @@ beside the package's fast preset, on the paper's experiments:
 
 ``--variants a,b`` adds one-at-a-time changes on top of the original-budget preset (see
 :data:`VARIANTS`) to find what a gap depends on: on the first ``--variant-seeds`` IV.C seeds and
-the first ``--variant-tasks`` two-point IV.B tasks. Every run is a sweep job (reused when finished,
-resumed when killed: ``docs/benchmarks.md``). Writes ``summary.md``, ``summary.csv``,
-``ivc_curve.png`` and ``ivb_curve.png`` under ``--out``; run folders under ``<out>/runs/``
-(git-ignored).
+the first ``--variant-tasks`` two-point IV.B tasks; ``--variants-only`` runs only them and the
+original-budget preset on the same seeds and tasks (their reference). Every run is a sweep job
+(reused when finished, resumed when killed: ``docs/benchmarks.md``). Writes ``summary.md``,
+``summary.csv``, ``ivc_curve.png`` (where IV.C runs) and ``ivb_curve.png`` under ``--out``; run
+folders under ``<out>/runs/`` (git-ignored).
 
     .venv/bin/python benchmarks/paper_original_budget.py --jobs 2           # 20 seeds, 2 x 10 tasks
     .venv/bin/python benchmarks/paper_original_budget.py --seeds 4 --tasks 2 --jobs 2
     .venv/bin/python benchmarks/paper_original_budget.py --jobs 2 --variants lr-1e-4,all-targets \
         --variant-seeds 0 --variant-tasks 4
     .venv/bin/python benchmarks/paper_original_budget.py --jobs 2 --reseed 1,2,5,8 --reseeds 2
+    .venv/bin/python benchmarks/paper_original_budget.py --jobs 2 --variants random-first \
+        --variant-seeds 0 --variant-tasks 10 --variants-only \
+        --out benchmarks/results/original_budget/random_first
     .venv/bin/python benchmarks/paper_original_budget.py --jobs 2 --variants literal \
         --variant-seeds 0 --variant-tasks 4     # single-sample steps: 43 min a run, 2 tasks
 
@@ -87,19 +91,29 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "posterior-var-0": {"posterior_variance_add": 0.0},
     "curve-distance": {"env": {"distance": "curve"}},
     "literal": {"training": "literal", "tasks": 2},
+    "random-first": {"env": {"initial": 10}, "points": (2, 3, 4, 5)},
+    "random-first-no-crossover": {
+        "env": {"initial": 10},
+        "crossover": False,
+        "points": (2, 3, 4, 5),
+    },
 }
 """One-at-a-time changes to the original-budget preset (``--variants``), by name: settings,
 under ``"env"`` the task's keyword arguments (``curve-distance``: the via-point reward read as
-the distance to the trajectory's graph, ``docs/environments.md``), or under ``"training"`` the
+the distance to the trajectory's graph, ``docs/environments.md``; ``random-first``: the run starts
+from 10 random smooth trajectories spanning the value range instead of the zero trajectory,
+``ViaPoints(initial=10)``, a guess at the notebooks' first buffer; ``random-first-no-crossover``
+the same without crossover), or under ``"training"`` the
 preset's training budget (``literal``: the notebooks' single-sample Adam steps at 1e-4, the same
 samples per generation as ``original``); ``"tasks"`` caps the variant's IV.B tasks below
-``--variant-tasks`` (``literal``: 2, since a run takes 43 minutes on the 2-core CPU)."""
+``--variant-tasks`` (``literal``: 2, since a run takes 43 minutes on the 2-core CPU); ``"points"``
+the numbers of via points it runs (default two only)."""
 
 
 def _variant(name: str) -> tuple[dict[str, Any], dict[str, Any], str]:
     """A variant's settings, environment keyword arguments and training budget."""
     v = dict(VARIANTS[name])
-    settings = {k: x for k, x in v.items() if k not in ("env", "training", "tasks")}
+    settings = {k: x for k, x in v.items() if k not in ("env", "training", "tasks", "points")}
     return settings, dict(v.get("env", {})), str(v.get("training", "original"))
 
 
@@ -113,10 +127,13 @@ def _jobs(
     args: argparse.Namespace, variants: Sequence[str]
 ) -> tuple[list[tuple[str, Any]], list[tuple[str, Any]]]:
     out = Path(args.out) / "runs"
+    only = args.variants_only
+    ivc_methods = {"original": IVC["original"]} if only else IVC
+    ivc_seeds = min(args.seeds, args.variant_seeds) if only else args.seeds
     ivc = [
         (key, m.job(BOTTLE, s, BOTTLE_BUDGET, out / "ivc" / key / f"seed{s}"))
-        for key, m in IVC.items()
-        for s in range(args.seeds)
+        for key, m in ivc_methods.items()
+        for s in range(ivc_seeds)
     ]
     for name in variants:
         settings, env, training = _variant(name)
@@ -128,17 +145,21 @@ def _jobs(
             )
             for s in range(min(args.seeds, args.variant_seeds))
         ]
+    ivb_methods = {"original": IVB["original"]} if only else IVB
+    ivb_points = (2,) if only else (2, 3)
+    ivb_tasks = max((_variant_tasks(v, args) for v in variants), default=0) if only else args.tasks
     ivb = [
         (
             key,
             m.job(VIA, k, VIA_BUDGET, out / "ivb" / key / f"n{n}" / f"task{k}", {"n_points": n}),
         )
-        for key, m in IVB.items()
-        for n in (2, 3)
-        for k in range(args.tasks)
+        for key, m in ivb_methods.items()
+        for n in ivb_points
+        for k in range(ivb_tasks)
     ]
-    for name in variants:  # two points: where the paper reports "perfect trajectories"
+    for name in variants:  # two points (by default): where the paper reports "perfect trajectories"
         settings, env, training = _variant(name)
+        points = tuple(VARIANTS[name].get("points", (2,)))
         m = Method(
             f"original budget, {name}", "rcnmp", settings, preset=f"via_points_paper-{training}"
         )
@@ -149,10 +170,11 @@ def _jobs(
                     VIA,
                     k,
                     VIA_BUDGET,
-                    out / "ivb" / name / "n2" / f"task{k}",
-                    {"n_points": 2, **env},
+                    out / "ivb" / name / f"n{n}" / f"task{k}",
+                    {"n_points": n, **env},
                 ),
             )
+            for n in points
             for k in range(_variant_tasks(name, args))
         ]
     return ivc, ivb
@@ -207,6 +229,33 @@ def reseed_lines(ivb: list[dict[str, Any]], again: list[dict[str, Any]]) -> list
     return lines
 
 
+def variant_lines(ivb: list[dict[str, Any]]) -> list[str]:
+    """The markdown table of every variant's two-point tasks, task by task, beside the
+    original-budget preset's runs of the same tasks."""
+    variants = [k for k in dict.fromkeys(r["key"] for r in ivb) if k.startswith("original+")]
+    if not variants:
+        return []
+    two = [r for r in ivb if r["env_kwargs"]["n_points"] == 2]
+    tasks = sorted({r["seed"] for r in two if r["key"] in variants})
+
+    def cell(key: str, k: int) -> str:
+        runs = [r for r in two if r["key"] == key and r["seed"] == k]
+        return f"{-runs[0]['best_reward'] / 2:.4f}" if runs else ""
+
+    lines = [
+        "",
+        "IV.B, two points, task by task: error per point after 300 rollouts (the original-budget "
+        "preset, then each variant on the same tasks).",
+        "",
+        "| method | " + " | ".join(f"task {k}" for k in tasks) + " |",
+        "|---|" + "---:|" * len(tasks),
+    ]
+    for key in ("original", *variants):
+        label = next(r["label"] for r in two if r["key"] == key)
+        lines.append(f"| {label} | " + " | ".join(cell(key, k) for k in tasks) + " |")
+    return lines
+
+
 def _describe(row: dict[str, Any]) -> str:
     n = row["env_kwargs"].get("n_points")
     if n is None:
@@ -250,10 +299,8 @@ def summarize(ivc: list[dict[str, Any]], ivb: list[dict[str, Any]]) -> list[dict
             }
         )
     for key in dict.fromkeys(r["key"] for r in ivb):
-        for n in (2, 3):
+        for n in sorted({r["env_kwargs"]["n_points"] for r in ivb if r["key"] == key}):
             sel = [r for r in ivb if r["key"] == key and r["env_kwargs"]["n_points"] == n]
-            if not sel:  # a variant runs two points only
-                continue
             final = [-r["best_reward"] / n for r in sel]
             early = [_error_at(load_run(r["out"], population=False), EARLY, n) for r in sel]
             table.append(
@@ -283,15 +330,19 @@ def markdown(table: list[dict[str, Any]], command: str, wall: float, reused: int
         f"{machine_line()}; wall time {wall / 60:.1f} min ({reused} runs reused). Original "
         "budget: the notebooks' training samples per generation (200k bottle, 100k via points, "
         "50k from generation 5 on) in mini-batches of 32 at step size 1e-4 x sqrt(32).",
-        "",
-        "IV.C, BottlePassing2D, 400 rollouts (the paper: 48 of 50 runs succeed within 10 "
-        "generations of 40):",
-        "",
-        "| method | runs | successes within 400 | median rollouts to first success "
-        "| final best reward (mean ± s.e.) | s per run |",
-        "|---|---:|---:|---:|---:|---:|",
     ]
-    for t in (t for t in table if t["experiment"] == "IV.C"):
+    ivc = [t for t in table if t["experiment"] == "IV.C"]
+    if ivc:  # none with --variants-only and no variant seeds
+        lines += [
+            "",
+            "IV.C, BottlePassing2D, 400 rollouts (the paper: 48 of 50 runs succeed within 10 "
+            "generations of 40):",
+            "",
+            "| method | runs | successes within 400 | median rollouts to first success "
+            "| final best reward (mean ± s.e.) | s per run |",
+            "|---|---:|---:|---:|---:|---:|",
+        ]
+    for t in ivc:
         med = "—" if t["median_first_success"] is None else f"{t['median_first_success']:g}"
         final = f"{t['final']:.3f}" + (
             "" if math.isnan(t["final_se"]) else f" ± {t['final_se']:.3f}"
@@ -323,7 +374,20 @@ def markdown(table: list[dict[str, Any]], command: str, wall: float, reused: int
     return "\n".join(lines) + "\n"
 
 
-def plot(ivc: list[dict[str, Any]], ivb: list[dict[str, Any]], out: Path) -> None:
+def plot(
+    ivc: list[dict[str, Any]], ivb: list[dict[str, Any]], out: Path, variants: bool = False
+) -> list[str]:
+    """Write the learning curves of the runs there are (IV.B's variants with ``variants``,
+    else the table has them); return the names written."""
+    written = ["ivb_curve.png"]
+    if ivc:
+        written.insert(0, "ivc_curve.png")
+        plot_ivc(ivc, out)
+    plot_ivb(ivb, out, variants)
+    return written
+
+
+def plot_ivc(ivc: list[dict[str, Any]], out: Path) -> None:
     fig, axes = figure((6.0, 4.2))
     ax = axes[0, 0]
     for i, key in enumerate(dict.fromkeys(r["key"] for r in ivc)):
@@ -336,25 +400,40 @@ def plot(ivc: list[dict[str, Any]], ivb: list[dict[str, Any]], out: Path) -> Non
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
     save_png(fig, out / "ivc_curve.png")
+
+
+def plot_ivb(ivb: list[dict[str, Any]], out: Path, variants: bool) -> None:
     fig, axes = figure((6.0, 4.2))
     ax = axes[0, 0]
     ax.set_yscale("log")
-    for i, key in enumerate(k for k in dict.fromkeys(r["key"] for r in ivb) if k in IVB):
-        sel = [r for r in ivb if r["key"] == key]  # variants (two points only) in the table
+    keys = [k for k in dict.fromkeys(r["key"] for r in ivb) if variants or k in IVB]
+    # with the variants, one curve per number of points (solid 2, dashed 3, dash-dot 4, dotted 5)
+    groups = [(k, n) for k in keys for n in ((2, 3, 4, 5) if variants else (None,))]
+    for key, n in groups:
+        sel = [r for r in ivb if r["key"] == key and n in (None, r["env_kwargs"]["n_points"])]
+        if not sel:
+            continue
         curves = []
         for r in sel:
             x, y = best_curve(load_run(r["out"], population=False))
             curves.append((x, -y / r["env_kwargs"]["n_points"]))
-        plot_band(ax, curves, f"{sel[0]['label']} ({len(sel)} tasks)", f"C{i}", lw=1.8)
+        label = f"{sel[0]['label']}" + ("" if n is None else f", {n} points")
+        style = {None: "-", 2: "-", 3: "--", 4: "-.", 5: ":"}[n]
+        plot_band(ax, curves, f"{label} ({len(sel)} tasks)", f"C{keys.index(key)}", lw=1.8,
+                  ls=style)  # fmt: skip
     ax.set_xlabel("rollouts")
     ax.set_ylabel("error per point, best so far (log)")
-    ax.set_title("IV.B via points, 2 and 3 points: mean ± s.e.", fontsize="medium")
+    points = sorted({r["env_kwargs"]["n_points"] for r in ivb})
+    ax.set_title(
+        f"IV.B via points, {' and '.join(map(str, points))} points: mean ± s.e.", fontsize="medium"
+    )
     ax.grid(alpha=0.3)
-    ax.legend(fontsize="small")
+    ax.legend(fontsize="small", loc="lower left" if variants else "best")
     save_png(fig, out / "ivb_curve.png")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The command line's options."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", type=int, default=20, help="IV.C seeds (default 20)")
     p.add_argument("--tasks", type=int, default=10, help="IV.B tasks per number of points")
@@ -363,12 +442,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "--variant-tasks", type=int, default=0, help="IV.B two-point tasks of each variant"
     )
+    p.add_argument(
+        "--variants-only",
+        action="store_true",
+        help="run only the variants and the original-budget preset on their seeds and tasks",
+    )
     p.add_argument("--reseed", default="", help="two-point tasks to run again with other seeds")
     p.add_argument("--reseeds", type=int, default=2, help="other seeds per --reseed task")
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel")
     p.add_argument("--keep", action="store_true", help="reuse runs made by other package code")
     p.add_argument("--out", default="benchmarks/results/original_budget")
-    args = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
     variants = names_in(args.variants, VARIANTS, "variants")
     ivc_jobs, ivb_jobs = _jobs(args, variants)
     again_jobs = _reseeded(args)
@@ -386,12 +474,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     write_csv(table, out / "summary.csv")
     text = markdown(table, command_line("paper_original_budget.py", argv), wall,
                     sum(r["reused"] for r in rows))  # fmt: skip
-    text += "\n".join(reseed_lines(ivb, again)) + ("\n" if again else "")
+    extra = variant_lines(ivb) + reseed_lines(ivb, again)
+    text += "\n".join(extra) + ("\n" if extra else "")
     (out / "summary.md").write_text(text)
-    plot(ivc, ivb, out)
+    pngs = plot(ivc, ivb, out, variants=args.variants_only)
     print()
     print(text, end="")
-    for name in ("summary.md", "summary.csv", "ivc_curve.png", "ivb_curve.png"):
+    for name in ("summary.md", "summary.csv", *pngs):
         print(f"wrote {out / name}")
     return 0
 

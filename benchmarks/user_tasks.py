@@ -22,11 +22,12 @@ import argparse
 import importlib.util
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 from _common import command_line, machine_line, standard_error
 
 from rcnmp_opt import RCNMPOptimizer, rollout
@@ -60,7 +61,23 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 
-def _register_my_tasks() -> None:
+def action_range(task: str) -> float:
+    """The median extent of the task's action box over its dimensions (as
+    ``protocol.action_range``): what relative settings multiply."""
+    register_my_tasks()
+    env = TASKS[task]()
+    try:
+        space: Any = env.action_space
+        extent = np.asarray(space.high, np.float64) - np.asarray(space.low, np.float64)
+    finally:
+        env.close()
+    return float(np.median(extent.reshape(-1, extent.shape[-1]).min(axis=0)))
+
+
+def register_my_tasks() -> None:
+    """Register ``ViaArm3-v0`` of ``examples/mytasks.py`` (once)."""
+    if "ViaArm3-v0" in gym.registry:
+        return
     path = Path(__file__).resolve().parents[1] / "examples" / "mytasks.py"
     spec = importlib.util.spec_from_file_location("mytasks", path)
     assert spec is not None and spec.loader is not None
@@ -73,14 +90,18 @@ TASKS: dict[str, Callable[[], gym.Env]] = {
 }
 
 
-def run(task: str, method: str, seed: int, budget: int) -> tuple[float, float]:
-    """Best reward and seconds of one run."""
+def run(
+    task: str, method: str, seed: int, budget: int, settings: Mapping[str, Any] | None = None
+) -> tuple[float, float]:
+    """Best reward and seconds of one run (``settings``: RC-NMP+'s, instead of the method's
+    :data:`VARIANTS` entry)."""
     env = TASKS[task]()
     start = time.perf_counter()
     if method == "cmaes":
         opt: Any = CMAES.from_env(env, seed=seed, max_evaluations=budget)
     else:
-        opt = RCNMPOptimizer.from_env(env, seed=seed, max_evaluations=budget, **VARIANTS[method])
+        given = VARIANTS[method] if settings is None else settings
+        opt = RCNMPOptimizer.from_env(env, seed=seed, max_evaluations=budget, **given)
     while not opt.stop():
         cands = opt.ask()
         opt.tell(cands, [rollout(env, c.trajectory, seed=0).reward for c in cands])
@@ -101,7 +122,7 @@ def main() -> None:
         unknown = [x for x in given if x not in known]
         if unknown:
             parser.error(f"unknown {what} {unknown}; expected some of {', '.join(known)}")
-    _register_my_tasks()
+    register_my_tasks()
     print(command_line())
     print(machine_line())
     rows = []

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 from gymnasium import spaces
+from scipy.interpolate import PchipInterpolator
 
 from rcnmp_opt.envs._base import EpisodicTrajectoryEnv
 from rcnmp_opt.envs.controller import PDController
@@ -45,6 +46,12 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
             the trajectory's graph, the polyline through ``(t / (T - 1), y_t)``, times scaled
             onto ``[0, 1]`` (a reading of the paper's "distance of each target point to the
             generated trajectory"; never more than the ``"time"`` distance).
+        initial: the trajectories an optimizer starts from: ``"zeros"`` (default), the zero
+            trajectory; or ``k`` (an integer >= 1), ``k`` random smooth trajectories that span the
+            value range, each a monotone cubic (PCHIP) through 6 evenly spaced knots with
+            values uniform in ``[0, 1)``, so within ``[0, 1)``: a guess at the first replay
+            buffer of the paper's via-point runs, which the paper does not give. They are drawn
+            after the via points, so a seed's task is the same either way.
         render_mode: None (no rendering).
 
     Spaces:
@@ -57,9 +64,10 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
     and the trajectory's graph). The paper reports ``-reward / n_points``.
 
     ``reset`` info: ``via_points`` ``(n_points, 1 + d)`` (time index, then values),
-    ``initial_trajectory`` zeros ``(T, d)``. ``step`` info: ``executed`` ``(T, d)``, ``errors``
-    ``(n_points,)``, ``mean_error``, ``success``, ``reward_distance`` (the reward's only term),
-    ``clipped``.
+    ``initial_trajectory`` zeros ``(T, d)`` (with ``initial=k``: the first of the ``k``) and,
+    with ``initial=k`` only, ``initial_trajectories`` ``(k, T, d)``. ``step`` info: ``executed``
+    ``(T, d)``, ``errors`` ``(n_points,)``, ``mean_error``, ``success``, ``reward_distance`` (the
+    reward's only term), ``clipped``.
 
     >>> env = ViaPointsEnv(n_points=3)
     >>> obs, info = env.reset(seed=0)
@@ -71,7 +79,8 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
 
     Version history:
         - v0: first version (paper IV.B; no controller, values in [0, 1)); the ``distance``
-          and ``points`` options were added later, their defaults the first version's task.
+          and ``points`` options were added later, their defaults the first version's task; so
+          was ``initial``, whose default is the first version's start.
     """
 
     task_family = "via_points"
@@ -86,8 +95,12 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
         action_bound: float = 1.0,
         distance: str = "time",
         points: Any = None,
+        initial: str | int = "zeros",
         render_mode: str | None = None,
     ) -> None:
+        whole = isinstance(initial, (int, np.integer)) and not isinstance(initial, bool)
+        if initial != "zeros" and not (whole and int(initial) >= 1):
+            raise ValueError(f"initial must be 'zeros' or an integer >= 1, got {initial!r}")
         fixed = None
         if points is not None:
             fixed = np.array(points, dtype=np.float64)
@@ -135,6 +148,7 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
         self.observation_space = spaces.Box(low=np.zeros_like(high), high=high, dtype=np.float64)
         self._via_points = np.zeros((self.n_points, 1 + self.dim))
         self._fixed = fixed
+        self.initial = initial if initial == "zeros" else int(initial)
 
     def _reset_task(self, options: dict[str, Any] | None) -> tuple[np.ndarray, dict[str, Any]]:
         if self._fixed is not None:
@@ -143,10 +157,13 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
             k = self.np_random.integers(0, self.horizon, size=self.n_points)
             values = self.np_random.random((self.n_points, self.dim))
             self._via_points = np.column_stack([k.astype(np.float64), values])
-        info = {
-            "via_points": self._via_points.copy(),
-            "initial_trajectory": np.zeros((self.horizon, self.dim)),
-        }
+        info: dict[str, Any] = {"via_points": self._via_points.copy()}
+        if self.initial == "zeros":
+            info["initial_trajectory"] = np.zeros((self.horizon, self.dim))
+        else:  # drawn after the via points: the task of a seed does not depend on it
+            first = _random_smooth(self.np_random, int(self.initial), self.horizon, self.dim)
+            info["initial_trajectories"] = first
+            info["initial_trajectory"] = first[0].copy()
         return self._via_points.ravel(), info
 
     def _execute(self, trajectory: np.ndarray) -> tuple[float, dict[str, Any]]:
@@ -166,6 +183,20 @@ class ViaPointsEnv(EpisodicTrajectoryEnv):
             "reward_distance": reward,
         }
         return reward, info
+
+
+INITIAL_KNOTS = 6
+"""Knots of each random smooth first trajectory of ``ViaPointsEnv(initial=k)``."""
+
+
+def _random_smooth(rng: np.random.Generator, k: int, horizon: int, dim: int) -> np.ndarray:
+    """``k`` trajectories (k, T, d), each coordinate a PCHIP curve through
+    :data:`INITIAL_KNOTS` evenly spaced knots with values uniform in [0, 1) (a PCHIP curve
+    never leaves the range of its knots)."""
+    knots = np.linspace(0.0, horizon - 1.0, INITIAL_KNOTS)
+    values = rng.random((INITIAL_KNOTS, k * dim))
+    curves = PchipInterpolator(knots, values, axis=0)(np.arange(horizon, dtype=np.float64))
+    return np.ascontiguousarray(curves.reshape(horizon, k, dim).transpose(1, 0, 2))
 
 
 def _curve_distances(trajectory: np.ndarray, via_points: np.ndarray) -> np.ndarray:

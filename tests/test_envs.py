@@ -327,6 +327,9 @@ def test_via_points_with_controller_scores_executed_path() -> None:
         ({"points": [[1.5, 0.5]]}, "time indices"),
         ({"points": [[200.0, 0.5]]}, "time indices"),
         ({"n_points": 3, "points": [[1.0, 0.5]]}, "n_points is 3 but points holds 1"),
+        ({"initial": 0}, "initial must be"),
+        ({"initial": "random"}, "initial must be"),
+        ({"initial": True}, "initial must be"),
     ],
 )
 def test_via_points_bad_kwargs_raise(kwargs: dict, match: str) -> None:
@@ -345,6 +348,38 @@ def test_via_points_fixed_points_give_the_drawn_task_whatever_the_seed() -> None
     other = ViaPointsEnv(n_points=2)
     other.reset(seed=5)
     assert env.step(traj)[1] == other.step(traj)[1]
+
+
+def test_via_points_random_first_trajectories_span_the_range_and_keep_the_task() -> None:
+    plain = ViaPointsEnv(n_points=3, dim=2)
+    env = ViaPointsEnv(n_points=3, dim=2, initial=12)
+    _, zero = plain.reset(seed=4)
+    _, info = env.reset(seed=4)
+    np.testing.assert_array_equal(info["via_points"], zero["via_points"])  # the same task
+    assert "initial_trajectories" not in zero
+    first = info["initial_trajectories"]
+    assert first.shape == (12, 200, 2)
+    np.testing.assert_array_equal(info["initial_trajectory"], first[0])
+    assert first.min() >= 0.0 and first.max() < 1.0  # PCHIP stays within its knots' range
+    assert first.max() - first.min() > 0.8  # they span the value range
+    assert np.abs(np.diff(first, 2, axis=1)).max() < 0.01  # smooth: small second differences
+    assert not np.allclose(first, env.reset(seed=5)[1]["initial_trajectories"])
+    np.testing.assert_array_equal(first, env.reset(seed=4)[1]["initial_trajectories"])
+    opt = rcnmp_opt.RCNMPOptimizer.from_env(env, seed=4)
+    np.testing.assert_array_equal(opt.initial_trajectories, first)  # from_env starts from all
+    assert [c.origin for c in opt.ask()][:12] == ["init"] * 12
+
+
+def test_from_env_names_initial_trajectories_of_the_wrong_shape() -> None:
+    class Env:
+        action_space = gym.spaces.Box(-1.0, 1.0, (10, 2))
+
+        def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict]:
+            return np.zeros(1), {"initial_trajectories": np.zeros((3, 9, 2))}
+
+    with pytest.raises(ValueError, match=r'info\["initial_trajectories"\] has trajectories of '
+                       r"shape \(9, 2\), expected \(10, 2\)"):  # fmt: skip
+        rcnmp_opt.RCNMPOptimizer.from_env(Env())
 
 
 def test_via_points_curve_distance_is_the_distance_to_the_graph() -> None:

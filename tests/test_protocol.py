@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import math
 from pathlib import Path
 
 import pytest
@@ -11,14 +12,19 @@ import tomllib
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def protocol():  # type: ignore[no-untyped-def]
+def benchmark_script(name: str):  # type: ignore[no-untyped-def]
+    """The module of ``benchmarks/<name>.py`` (the scripts import ``_common`` beside them)."""
     mp = pytest.MonkeyPatch()
-    mp.syspath_prepend(str(ROOT / "benchmarks"))  # the scripts import _common beside them
+    mp.syspath_prepend(str(ROOT / "benchmarks"))
     try:
-        yield importlib.import_module("protocol")
+        return importlib.import_module(name)
     finally:
         mp.undo()
+
+
+@pytest.fixture(scope="module")
+def protocol():  # type: ignore[no-untyped-def]
+    return benchmark_script("protocol")
 
 
 def test_tuning_runs_use_only_tuning_instances(protocol, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
@@ -100,12 +106,7 @@ def test_headline_marks_the_best_and_calls_differences_within_the_noise_level(pr
 
 
 def test_a_candidate_default_is_judged_on_the_tuning_split_only(tmp_path: Path) -> None:
-    mp = pytest.MonkeyPatch()
-    mp.syspath_prepend(str(ROOT / "benchmarks"))
-    try:
-        cand = importlib.import_module("candidate_defaults")
-    finally:
-        mp.undo()
+    cand = benchmark_script("candidate_defaults")
     items = ["train_steps=100", "initial_noise=rel:0.1", "units=action_range"]
     relative = cand.parse_settings(items)
     assert relative == {"train_steps": 100, "initial_noise": ("rel", 0.1), "units": "action_range"}
@@ -131,3 +132,49 @@ def test_a_candidate_default_is_judged_on_the_tuning_split_only(tmp_path: Path) 
         assert set(seeds).isdisjoint(set(f.tune) | set(f.test))
     with pytest.raises(SystemExit, match="--instances"):
         cand.split_seeds("via_points", "screen", 0)
+    _, both = cand.plan(families, relative, tmp_path, split="both", instances=3)
+    for name in families:
+        f = cand.FAMILIES[name]
+        seeds = [job.seed for key, job in both if key.startswith(f"{name}|")]
+        assert sorted(seeds) == sorted(2 * [*f.tune, *cand.SCREEN[:3]]), name
+        assert set(seeds).isdisjoint(f.test)
+    # Paired: a small loss on every instance is behind, though the unpaired means are level.
+    defaults, candidate = [1.0, 2.0, 3.0, 4.0], [0.9, 1.9, 2.95, 3.9]
+    assert cand.verdict(candidate, defaults) == "level"
+    assert cand.paired_verdict(candidate, defaults) == "behind"
+    assert cand.paired_verdict(defaults, candidate) == "ahead"
+    assert cand.paired_verdict([0.9, 2.1, 2.9, 4.1], defaults) == "level"
+    assert cand.paired_verdict([5.0], [1.0]) == "level"  # one instance: no spread to judge by
+    # The user tasks: relative values resolved on their own action boxes, seeds off the splits.
+    assert cand.user_tasks.action_range("arm") == pytest.approx(2 * math.pi)  # radians
+    assert cand.user_tasks.action_range("reacher") == pytest.approx(2.0)  # N m
+    assert cand.user_runs(relative, 0, 1) == []
+    with pytest.raises(SystemExit, match="--user-tasks"):
+        cand.user_runs(relative, -1, 1)
+
+
+def test_the_original_budget_variants_only_plan_runs_the_variants_and_their_reference() -> None:
+    ob = benchmark_script("paper_original_budget")
+    args = ["--variants", "random-first-no-crossover,lr-1e-4", "--variant-seeds", "0",
+            "--variant-tasks", "3", "--variants-only"]  # fmt: skip
+    p = ob.parse_args(args)
+    ivc, ivb = ob._jobs(p, ["random-first-no-crossover", "lr-1e-4"])
+    assert ivc == []  # no IV.C seeds asked for
+    by_key: dict[str, list] = {}
+    for key, job in ivb:
+        by_key.setdefault(key, []).append(job)
+    assert set(by_key) == {"original", "original+random-first-no-crossover", "original+lr-1e-4"}
+    # the reference: the original-budget preset on the same two-point tasks, nothing else
+    assert sorted((j.seed, j.env_kwargs["n_points"]) for j in by_key["original"]) == [
+        (0, 2), (1, 2), (2, 2)]  # fmt: skip
+    random_first = by_key["original+random-first-no-crossover"]
+    assert sorted((j.seed, j.env_kwargs["n_points"]) for j in random_first) == [
+        (k, n) for k in range(3) for n in (2, 3, 4, 5)]  # fmt: skip
+    assert all(j.env_kwargs["initial"] == 10 for j in random_first)
+    assert all(j.settings == {"crossover": False} for j in random_first)
+    assert all(j.preset == "via_points_paper-original" for j in random_first)
+    assert {j.env_kwargs["n_points"] for j in by_key["original+lr-1e-4"]} == {2}
+    # without --variants-only the base runs are all there
+    full = ob.parse_args(args[:-1])
+    ivc, ivb = ob._jobs(full, ["random-first-no-crossover"])
+    assert len(ivc) == 2 * 20 and {k for k, _ in ivb} >= set(ob.IVB)

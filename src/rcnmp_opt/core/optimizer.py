@@ -257,7 +257,8 @@ class BaseOptimizer(abc.ABC):
         cls, env: Any, seed: int | None = None, *, preset: str | None = None, **overrides: Any
     ) -> BaseOptimizer:
         """An optimizer for ``env``: ``T``, ``d`` and bounds from its action space, the initial
-        trajectory from ``info["initial_trajectory"]`` of ``env.reset(seed=seed)``.
+        trajectory from ``info["initial_trajectory"]`` of ``env.reset(seed=seed)``, or several
+        from ``info["initial_trajectories"]`` ``(n, T, d)`` where the environment gives them.
 
         ``preset`` names a preset of the config class (``config.presets``); without one (and
         without ``config=``), the preset the config class keeps for the environment's declared
@@ -270,13 +271,15 @@ class BaseOptimizer(abc.ABC):
                 "for a parameter-vector action space use the unwrapped trajectory environment"
             )
         _, info = env.reset(seed=seed)
-        initial = info.get("initial_trajectory")
+        key = "initial_trajectories" if "initial_trajectories" in info else "initial_trajectory"
+        initial = info.get(key)
         if initial is None:
             initial = np.zeros(shape)
-        initial = as_trajectories(initial, 'info["initial_trajectory"]')
+        initial = as_trajectories(initial, f'info["{key}"]')
         if initial.shape[1:] != tuple(shape):
             raise ValueError(
-                f'info["initial_trajectory"] has shape {initial.shape[1:]}, expected {tuple(shape)}'
+                f'info["{key}"] has trajectories of shape {initial.shape[1:]}, expected '
+                f"{tuple(shape)}"
             )
         bounds = (np.asarray(space.low, np.float64), np.asarray(space.high, np.float64))
         if preset is None and "config" not in overrides:
