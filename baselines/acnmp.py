@@ -131,6 +131,10 @@ class ACNMP(CNMP):
         below and the constrained minimizer is on the boundary, along ``G`` too.
         """
         mu0, _ = self.predict()
+        # The step depends on the advantages' scale only through |G| / S, which scaling leaves
+        # alone: scaled to at most 1, huge advantages (a baseline far from rewards that hardly
+        # spread) cannot overflow |G|.
+        adv = adv / np.abs(adv).max()
         g = np.mean(adv[:, None, None] * (actions - mu0[None]), axis=0)
         g_norm = float(np.sqrt(np.mean(g**2)))
         if g_norm == 0:

@@ -9,7 +9,6 @@ from typing import Any
 
 import numpy as np
 from gymnasium import spaces
-from scipy.interpolate import PchipInterpolator
 
 from rcnmp_opt.envs._base import EpisodicTrajectoryEnv
 from rcnmp_opt.envs.controller import PDController
@@ -193,6 +192,8 @@ def _random_smooth(rng: np.random.Generator, k: int, horizon: int, dim: int) -> 
     """``k`` trajectories (k, T, d), each coordinate a PCHIP curve through
     :data:`INITIAL_KNOTS` evenly spaced knots with values uniform in [0, 1) (a PCHIP curve
     never leaves the range of its knots)."""
+    from scipy.interpolate import PchipInterpolator  # here: gym.make must not import scipy
+
     knots = np.linspace(0.0, horizon - 1.0, INITIAL_KNOTS)
     values = rng.random((INITIAL_KNOTS, k * dim))
     curves = PchipInterpolator(knots, values, axis=0)(np.arange(horizon, dtype=np.float64))

@@ -212,6 +212,19 @@ def test_acnmp_adaptation_improves_its_mean():
     assert means[0] < -0.09 and max(means[-3:]) > means[0] + 0.02
 
 
+def test_acnmp_adapted_mean_ignores_the_advantages_scale_even_where_it_would_overflow():
+    opt = ACNMP(np.zeros((_T1, 2)), seed=0, **_TINY_NET)
+    rng = np.random.default_rng(0)
+    actions = rng.normal(0.0, 0.1, (7, _T1, 2))
+    adv = rng.normal(0.0, 1.0, 7)
+    target = opt._adapted_mean(actions, adv)
+    assert target is not None and np.isfinite(target).all()
+    # A baseline far from rewards that hardly spread gives advantages near 1e157: squaring them
+    # overflowed float64, and the step is the same for any positive scale.
+    for scale in (1e-3, 1e157):
+        np.testing.assert_allclose(opt._adapted_mean(actions, scale * adv), target, atol=1e-12)
+
+
 def test_ppo_improves():
     opt = PPO(
         np.zeros((_T1, 1)),
