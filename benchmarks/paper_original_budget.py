@@ -403,32 +403,33 @@ def plot_ivc(ivc: list[dict[str, Any]], out: Path) -> None:
 
 
 def plot_ivb(ivb: list[dict[str, Any]], out: Path, variants: bool) -> None:
-    fig, axes = figure((6.0, 4.2))
-    ax = axes[0, 0]
-    ax.set_yscale("log")
+    """Error per point against rollouts: every method over its tasks; with ``variants``, two
+    panels: the two-point tasks of every method, and each method over all its tasks (the
+    paper's Fig. 4 left averages 2 to 5 points)."""
     keys = [k for k in dict.fromkeys(r["key"] for r in ivb) if variants or k in IVB]
-    # with the variants, one curve per number of points (solid 2, dashed 3, dash-dot 4, dotted 5)
-    groups = [(k, n) for k in keys for n in ((2, 3, 4, 5) if variants else (None,))]
-    for key, n in groups:
-        sel = [r for r in ivb if r["key"] == key and n in (None, r["env_kwargs"]["n_points"])]
-        if not sel:
-            continue
-        curves = []
-        for r in sel:
-            x, y = best_curve(load_run(r["out"], population=False))
-            curves.append((x, -y / r["env_kwargs"]["n_points"]))
-        label = f"{sel[0]['label']}" + ("" if n is None else f", {n} points")
-        style = {None: "-", 2: "-", 3: "--", 4: "-.", 5: ":"}[n]
-        plot_band(ax, curves, f"{label} ({len(sel)} tasks)", f"C{keys.index(key)}", lw=1.8,
-                  ls=style)  # fmt: skip
-    ax.set_xlabel("rollouts")
-    ax.set_ylabel("error per point, best so far (log)")
-    points = sorted({r["env_kwargs"]["n_points"] for r in ivb})
-    ax.set_title(
-        f"IV.B via points, {' and '.join(map(str, points))} points: mean ± s.e.", fontsize="medium"
-    )
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize="small", loc="lower left" if variants else "best")
+    panels: list[int | None] = [2, None] if variants else [None]  # None: every number of points
+    fig, axes = figure((6.0, 4.2), n_cols=len(panels))
+    for ax, n in zip(axes[0], panels, strict=True):
+        ax.set_yscale("log")
+        for i, key in enumerate(keys):
+            sel = [r for r in ivb if r["key"] == key and n in (None, r["env_kwargs"]["n_points"])]
+            if variants and n is None and len({r["env_kwargs"]["n_points"] for r in sel}) < 2:
+                continue  # the same runs as the two-point panel
+            curves = []
+            for r in sel:
+                x, y = best_curve(load_run(r["out"], population=False))
+                curves.append((x, -y / r["env_kwargs"]["n_points"]))
+            plot_band(ax, curves, f"{sel[0]['label']} ({len(sel)} tasks)", f"C{i}", lw=1.8)
+        points = sorted(
+            {r["env_kwargs"]["n_points"] for r in ivb if n in (None, r["env_kwargs"]["n_points"])}
+        )
+        ax.set_xlabel("rollouts")
+        ax.set_ylabel("error per point, best so far (log)")
+        ax.set_title(
+            f"IV.B via points, {', '.join(map(str, points))} points: mean ± s.e.", fontsize="medium"
+        )
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
     save_png(fig, out / "ivb_curve.png")
 
 
