@@ -46,6 +46,14 @@ __all__ = [
 # ------------------------------------------------------------------------------- runs
 
 
+def box_extent(space: Any) -> float:
+    """The median extent ``high - low`` of an action box ``(T, d)`` over its dimensions (the
+    smallest over time; 1 where unbounded): what relative settings multiply."""
+    extent = np.asarray(space.high, np.float64) - np.asarray(space.low, np.float64)
+    per_dim = extent.reshape(-1, extent.shape[-1]).min(axis=0)
+    return float(np.median(np.where(np.isfinite(per_dim), per_dim, 1.0)))
+
+
 @dataclass(frozen=True)
 class Method:
     """One line of a comparison: an algorithm of the registry, its switches, a preset."""

@@ -141,12 +141,8 @@ USER_TASKS = ("arm", "reacher")
 def _user_run(item: tuple[str, str, int, dict[str, Any]]) -> dict[str, Any]:
     task, kind, seed, settings = item
     user_tasks.register_my_tasks()
-    best, seconds = user_tasks.run(task, "rcnmp", seed, USER_BUDGET, settings)
+    best, seconds = user_tasks.run(task, "rcnmp", seed, user_tasks.BUDGET, settings)
     return {"key": f"user:{task}|{kind}", "seed": seed, "best_reward": best, "seconds": seconds}
-
-
-USER_BUDGET = 400
-"""Rollouts of a user-task run (as ``benchmarks/user_tasks.py``)."""
 
 
 def user_runs(relative: dict[str, Any], n: int, jobs: int) -> list[dict[str, Any]]:

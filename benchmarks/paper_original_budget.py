@@ -408,6 +408,11 @@ def plot_ivb(ivb: list[dict[str, Any]], out: Path, variants: bool) -> None:
     paper's Fig. 4 left averages 2 to 5 points)."""
     keys = [k for k in dict.fromkeys(r["key"] for r in ivb) if variants or k in IVB]
     panels: list[int | None] = [2, None] if variants else [None]  # None: every number of points
+    error = {}  # each run's best-so-far error per point, read once for every panel
+    for r in ivb:
+        if r["key"] in keys:
+            x, y = best_curve(load_run(r["out"], population=False))
+            error[r["out"]] = (x, -y / r["env_kwargs"]["n_points"])
     fig, axes = figure((6.0, 4.2), n_cols=len(panels))
     for ax, n in zip(axes[0], panels, strict=True):
         ax.set_yscale("log")
@@ -415,10 +420,7 @@ def plot_ivb(ivb: list[dict[str, Any]], out: Path, variants: bool) -> None:
             sel = [r for r in ivb if r["key"] == key and n in (None, r["env_kwargs"]["n_points"])]
             if variants and n is None and len({r["env_kwargs"]["n_points"] for r in sel}) < 2:
                 continue  # the same runs as the two-point panel
-            curves = []
-            for r in sel:
-                x, y = best_curve(load_run(r["out"], population=False))
-                curves.append((x, -y / r["env_kwargs"]["n_points"]))
+            curves = [error[r["out"]] for r in sel]
             plot_band(ax, curves, f"{sel[0]['label']} ({len(sel)} tasks)", f"C{i}", lw=1.8)
         points = sorted(
             {r["env_kwargs"]["n_points"] for r in ivb if n in (None, r["env_kwargs"]["n_points"])}

@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 from _common import (
     Job,
+    box_extent,
     command_line,
     figure,
     machine_line,
@@ -117,13 +118,9 @@ def action_range(env_id: str, kwargs: Mapping[str, Any]) -> float:
 
     env = gym.make(env_id, **dict(kwargs))
     try:
-        space: Any = env.action_space
-        extent = np.asarray(space.high, np.float64) - np.asarray(space.low, np.float64)
+        return box_extent(env.action_space)
     finally:
         env.close()
-    per_dim = extent.reshape(-1, extent.shape[-1]).min(axis=0)
-    per_dim = np.where(np.isfinite(per_dim), per_dim, 1.0)
-    return float(np.median(per_dim))
 
 
 def resolve(settings: Mapping[str, Any], scale: float) -> dict[str, Any]:

@@ -27,8 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
-from _common import command_line, machine_line, standard_error
+from _common import box_extent, command_line, machine_line, standard_error
 
 from rcnmp_opt import RCNMPOptimizer, rollout
 from rcnmp_opt.baselines import CMAES
@@ -61,17 +60,19 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 
+BUDGET = 400
+"""Rollouts of a run (``--budget``)."""
+
+
 def action_range(task: str) -> float:
     """The median extent of the task's action box over its dimensions (as
     ``protocol.action_range``): what relative settings multiply."""
     register_my_tasks()
     env = TASKS[task]()
     try:
-        space: Any = env.action_space
-        extent = np.asarray(space.high, np.float64) - np.asarray(space.low, np.float64)
+        return box_extent(env.action_space)
     finally:
         env.close()
-    return float(np.median(extent.reshape(-1, extent.shape[-1]).min(axis=0)))
 
 
 def register_my_tasks() -> None:
@@ -115,7 +116,7 @@ def main() -> None:
     methods = ",".join(["cmaes", *VARIANTS])
     parser.add_argument("--methods", default=methods, help=f"of {methods}")
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--budget", type=int, default=400, help="rollouts per run")
+    parser.add_argument("--budget", type=int, default=BUDGET, help="rollouts per run")
     args = parser.parse_args()
     tasks, names = args.tasks.split(","), args.methods.split(",")
     for given, known, what in ((tasks, TASKS, "task"), (names, ["cmaes", *VARIANTS], "method")):
