@@ -97,23 +97,38 @@ VARIANTS: dict[str, dict[str, Any]] = {
         "crossover": False,
         "points": (2, 3, 4, 5),
     },
+    "random-first-no-crossover-10": {
+        "env": {"initial": 10},
+        "crossover": False,
+        "population_size": 10,
+        "points": (2, 3, 4, 5),
+        "budget": 150,
+    },
 }
 """One-at-a-time changes to the original-budget preset (``--variants``), by name: settings,
 under ``"env"`` the task's keyword arguments (``curve-distance``: the via-point reward read as
 the distance to the trajectory's graph, ``docs/environments.md``; ``random-first``: the run starts
 from 10 random smooth trajectories spanning the value range instead of the zero trajectory,
 ``ViaPoints(initial=10)``, a guess at the notebooks' first buffer; ``random-first-no-crossover``
-the same without crossover), or under ``"training"`` the
+the same without crossover, its 20 candidates a generation all sampled;
+``random-first-no-crossover-10`` without crossover and without the crossover children, 10
+sampled candidates a generation, the paper's ablation read literally, for 15 generations as the
+runs with crossover), or under ``"training"`` the
 preset's training budget (``literal``: the notebooks' single-sample Adam steps at 1e-4, the same
 samples per generation as ``original``); ``"tasks"`` caps the variant's IV.B tasks below
 ``--variant-tasks`` (``literal``: 2, since a run takes 43 minutes on the 2-core CPU); ``"points"``
-the numbers of via points it runs (default two only)."""
+the numbers of via points it runs (default two only); ``"budget"`` its rollouts (default 300)."""
+
+POPULATION = 20
+"""Candidates per generation of the via-point preset (10 sampled + 10 crossover, as the
+notebooks); a variant may set its own ``population_size``."""
 
 
 def _variant(name: str) -> tuple[dict[str, Any], dict[str, Any], str]:
     """A variant's settings, environment keyword arguments and training budget."""
     v = dict(VARIANTS[name])
-    settings = {k: x for k, x in v.items() if k not in ("env", "training", "tasks", "points")}
+    plan = ("env", "training", "tasks", "points", "budget")
+    settings = {k: x for k, x in v.items() if k not in plan}
     return settings, dict(v.get("env", {})), str(v.get("training", "original"))
 
 
@@ -169,7 +184,7 @@ def _jobs(
                 m.job(
                     VIA,
                     k,
-                    VIA_BUDGET,
+                    int(VARIANTS[name].get("budget", VIA_BUDGET)),
                     out / "ivb" / name / f"n{n}" / f"task{k}",
                     {"n_points": n, **env},
                 ),
@@ -256,6 +271,78 @@ def variant_lines(ivb: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+CROSSOVER_PAIRS = (
+    ("random-first", "random-first-no-crossover"),
+    ("random-first", "random-first-no-crossover-10"),
+)
+"""(with crossover, without) variant pairs compared task by task where both ran."""
+CROSSOVER_ROLLOUTS, CROSSOVER_GENERATIONS = (40, 60, 100, 150, 300), (2, 3, 5, 8, 15)
+
+
+def _population(key: str) -> int:
+    """Candidates per generation of the IV.B runs under ``key``."""
+    name = key.removeprefix("original+")
+    return POPULATION if name == key else int(VARIANTS[name].get("population_size", POPULATION))
+
+
+def crossover_lines(ivb: list[dict[str, Any]]) -> list[str]:
+    """The markdown table of :data:`CROSSOVER_PAIRS`: error per point with and without
+    crossover, paired task by task over every number of points, after the same rollouts and
+    after the same generations (the paper's Fig. 4 left does not say which its axis counts)."""
+    lines: list[str] = []
+    errors: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # each run's curve, read once
+
+    def error(r: dict[str, Any], rollouts: int) -> float:
+        if r["out"] not in errors:
+            x, y = best_curve(load_run(r["out"], population=False))
+            errors[r["out"]] = (x, -y / r["env_kwargs"]["n_points"])
+        x, e = errors[r["out"]]
+        return float(e[np.searchsorted(x, rollouts, side="right") - 1])
+
+    for with_, without in CROSSOVER_PAIRS:
+        a, b = f"original+{with_}", f"original+{without}"
+        runs = {
+            k: {(r["env_kwargs"]["n_points"], r["seed"]): r for r in ivb if r["key"] == k}
+            for k in (a, b)
+        }
+        tasks = sorted(set(runs[a]) & set(runs[b]))
+        if not tasks:
+            continue
+        if not lines:
+            lines += [
+                "",
+                "IV.B, crossover paired task by task over every number of points: error per "
+                "point with and without crossover (mean over tasks), their difference (with "
+                "minus without, mean ± s.e.; negative: crossover lower) and the tasks where "
+                "crossover is lower.",
+                "",
+                "| without crossover | tasks | after | with | without | with − without "
+                "| crossover lower |",
+                "|---|---:|---|---:|---:|---:|---:|",
+            ]
+        pa, pb = _population(a), _population(b)
+        label = f"{without} ({pb} a generation, with crossover {pa})"
+        for unit, counts in (
+            ("rollouts", CROSSOVER_ROLLOUTS),
+            ("generations", CROSSOVER_GENERATIONS),
+        ):
+            for c in counts:
+                ra, rb = (c, c) if unit == "rollouts" else (c * pa, c * pb)
+                pairs = [(runs[a][t], runs[b][t]) for t in tasks]
+                if any(x["evaluations"] < ra or y["evaluations"] < rb for x, y in pairs):
+                    continue  # beyond a run's budget
+                ea = [error(x, ra) for x, _ in pairs]
+                eb = [error(y, rb) for _, y in pairs]
+                d = [u - v for u, v in zip(ea, eb, strict=True)]
+                lower = sum(u < v for u, v in zip(ea, eb, strict=True))
+                se = standard_error(d)
+                lines.append(
+                    f"| {label} | {len(tasks)} | {c} {unit} | {np.mean(ea):.4f} "
+                    f"| {np.mean(eb):.4f} | {np.mean(d):+.4f} ± {se:.4f} | {lower}/{len(tasks)} |"
+                )
+    return lines
+
+
 def _describe(row: dict[str, Any]) -> str:
     n = row["env_kwargs"].get("n_points")
     if n is None:
@@ -316,6 +403,7 @@ def summarize(ivc: list[dict[str, Any]], ivb: list[dict[str, Any]]) -> list[dict
                     "final_se": standard_error(final),
                     "early": float(np.mean(early)),
                     "early_se": standard_error(early),
+                    "rollouts": max(r["evaluations"] for r in sel),
                     "seconds": float(np.mean([r["seconds"] for r in sel])),
                 }
             )
@@ -367,6 +455,8 @@ def markdown(table: list[dict[str, Any]], command: str, wall: float, reused: int
         final = f"{t['final']:.4f}" + (
             "" if math.isnan(t["final_se"]) else f" ± {t['final_se']:.4f}"
         )
+        if t["rollouts"] < VIA_BUDGET:  # a variant with a smaller budget: its final error
+            final = f"({final} after {t['rollouts']})"
         lines.append(
             f"| {t['label']} | {t['n_points']} | {t['runs']} | {early} | {final} "
             f"| {t['successes']}/{t['runs']} | {t['seconds']:.0f} |"
@@ -403,35 +493,40 @@ def plot_ivc(ivc: list[dict[str, Any]], out: Path) -> None:
 
 
 def plot_ivb(ivb: list[dict[str, Any]], out: Path, variants: bool) -> None:
-    """Error per point against rollouts: every method over its tasks; with ``variants``, two
+    """Error per point against rollouts: every method over its tasks; with ``variants``, three
     panels: the two-point tasks of every method, and each method over all its tasks (the
-    paper's Fig. 4 left averages 2 to 5 points)."""
+    paper's Fig. 4 left averages 2 to 5 points) against rollouts and against generations."""
     keys = [k for k in dict.fromkeys(r["key"] for r in ivb) if variants or k in IVB]
-    panels: list[int | None] = [2, None] if variants else [None]  # None: every number of points
+    panels: list[tuple[int | None, str]] = (  # None: every number of points
+        [(2, "rollouts"), (None, "rollouts"), (None, "generations")]
+        if variants
+        else [(None, "rollouts")]
+    )
     error = {}  # each run's best-so-far error per point, read once for every panel
     for r in ivb:
         if r["key"] in keys:
             x, y = best_curve(load_run(r["out"], population=False))
             error[r["out"]] = (x, -y / r["env_kwargs"]["n_points"])
     fig, axes = figure((6.0, 4.2), n_cols=len(panels))
-    for ax, n in zip(axes[0], panels, strict=True):
+    for ax, (n, unit) in zip(axes[0], panels, strict=True):
         ax.set_yscale("log")
         for i, key in enumerate(keys):
             sel = [r for r in ivb if r["key"] == key and n in (None, r["env_kwargs"]["n_points"])]
             if variants and n is None and len({r["env_kwargs"]["n_points"] for r in sel}) < 2:
                 continue  # the same runs as the two-point panel
-            curves = [error[r["out"]] for r in sel]
+            per = _population(key) if unit == "generations" else 1
+            curves = [(error[r["out"]][0] / per, error[r["out"]][1]) for r in sel]
             plot_band(ax, curves, f"{sel[0]['label']} ({len(sel)} tasks)", f"C{i}", lw=1.8)
         points = sorted(
             {r["env_kwargs"]["n_points"] for r in ivb if n in (None, r["env_kwargs"]["n_points"])}
         )
-        ax.set_xlabel("rollouts")
+        ax.set_xlabel(unit)
         ax.set_ylabel("error per point, best so far (log)")
         ax.set_title(
             f"IV.B via points, {', '.join(map(str, points))} points: mean ± s.e.", fontsize="medium"
         )
         ax.grid(alpha=0.3)
-        ax.legend(fontsize="small")
+        ax.legend(fontsize="x-small" if variants else "small", framealpha=0.6)
     save_png(fig, out / "ivb_curve.png")
 
 
@@ -477,7 +572,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     write_csv(table, out / "summary.csv")
     text = markdown(table, command_line("paper_original_budget.py", argv), wall,
                     sum(r["reused"] for r in rows))  # fmt: skip
-    extra = variant_lines(ivb) + reseed_lines(ivb, again)
+    extra = variant_lines(ivb) + crossover_lines(ivb) + reseed_lines(ivb, again)
     text += "\n".join(extra) + ("\n" if extra else "")
     (out / "summary.md").write_text(text)
     pngs = plot(ivc, ivb, out, variants=args.variants_only)

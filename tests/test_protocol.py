@@ -6,6 +6,7 @@ import importlib
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import tomllib
 
@@ -178,3 +179,37 @@ def test_the_original_budget_variants_only_plan_runs_the_variants_and_their_refe
     full = ob.parse_args(args[:-1])
     ivc, ivb = ob._jobs(full, ["random-first-no-crossover"])
     assert len(ivc) == 2 * 20 and {k for k, _ in ivb} >= set(ob.IVB)
+
+
+def test_the_crossover_table_pairs_tasks_by_rollouts_and_by_generations(monkeypatch) -> None:
+    ob = benchmark_script("paper_original_budget")
+    p = ob.parse_args(["--variants", "random-first-no-crossover-10", "--variant-seeds", "0",
+                       "--variant-tasks", "2", "--variants-only"])  # fmt: skip
+    _, ivb = ob._jobs(p, ["random-first-no-crossover-10"])
+    half = [job for key, job in ivb if key == "original+random-first-no-crossover-10"]
+    assert {j.budget for j in half} == {150}  # 15 generations of 10, as many as with crossover
+    assert all(j.settings == {"crossover": False, "population_size": 10} for j in half)
+    assert ob._population("original+random-first-no-crossover-10") == 10
+    assert ob._population("original+random-first") == ob._population("original") == 20
+    # Both error curves fall by half a generation: level after the same rollouts, crossover
+    # lower after the same generations (it has tried twice as many candidates by then).
+    curves = {}
+    rows = []
+    for key, budget in (
+        ("original+random-first", 300),
+        ("original+random-first-no-crossover-10", 150),
+    ):
+        for k in range(3):
+            out = f"{key}/{k}"
+            x = np.arange(1, budget + 1)
+            curves[out] = (x, -2.0 * (1.0 + k) / x)  # two points: error (1 + k) / rollouts
+            rows.append({"key": key, "seed": k, "env_kwargs": {"n_points": 2}, "out": out,
+                         "evaluations": budget})  # fmt: skip
+    monkeypatch.setattr(ob, "load_run", lambda out, population: out)
+    monkeypatch.setattr(ob, "best_curve", lambda run: curves[run])
+    lines = ob.crossover_lines(rows)
+    by_count = {line.split(" | ")[2]: line for line in lines if line.startswith("| random")}
+    assert "+0.0000 ± 0.0000 | 0/3" in by_count["40 rollouts"]
+    assert "300 rollouts" not in by_count  # beyond the variant's budget
+    assert "| 0/3 |" not in by_count["2 generations"] and "| 3/3 |" in by_count["2 generations"]
+    assert "15 generations" in by_count
