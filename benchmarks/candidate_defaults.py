@@ -138,6 +138,13 @@ USER_TASKS = ("arm", "reacher")
 """The tasks of ``benchmarks/user_tasks.py`` that ``--user-tasks`` adds."""
 
 
+def table_name(name: str, split: str) -> str:
+    """The file of a candidate's table: ``name`` with the split's suffix (``-screen``,
+    ``-both``; none for the tuning split), once, even where ``name`` already ends in it."""
+    suffix = {"tune": "", "screen": "-screen", "both": "-both"}[split]
+    return f"{name.removesuffix(suffix) if suffix else name}{suffix}.md"
+
+
 def _user_run(item: tuple[str, str, int, dict[str, Any]]) -> dict[str, Any]:
     task, kind, seed, settings = item
     user_tasks.register_my_tasks()
@@ -260,8 +267,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     text = "\n".join(lines)
     results = Path(args.results)
     results.mkdir(parents=True, exist_ok=True)
-    suffix = {"tune": "", "screen": "-screen", "both": "-both"}[args.split]
-    (results / f"{name}{suffix}.md").write_text(text)
+    (results / table_name(name, args.split)).write_text(text)
     print()
     print(text, end="")
     return 0

@@ -150,6 +150,11 @@ def test_a_candidate_default_is_judged_on_the_tuning_split_only(tmp_path: Path) 
     assert cand.user_tasks.action_range("arm") == pytest.approx(2 * math.pi)  # radians
     assert cand.user_tasks.action_range("reacher") == pytest.approx(2.0)  # N m
     assert cand.user_runs(relative, 0, 1) == []
+    # A table's file carries the split once, whether or not the name already ends in it.
+    assert cand.table_name("steps-150", "both") == "steps-150-both.md"
+    assert cand.table_name("steps-150-both", "both") == "steps-150-both.md"
+    assert cand.table_name("steps-150", "screen") == "steps-150-screen.md"
+    assert cand.table_name("steps-150-both", "tune") == "steps-150-both.md"
     with pytest.raises(SystemExit, match="--user-tasks"):
         cand.user_runs(relative, -1, 1)
 
