@@ -38,6 +38,7 @@ folders under ``<out>/runs/`` (git-ignored).
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import statistics
 import sys
@@ -60,6 +61,7 @@ from _common import (
     write_csv,
 )
 
+from rcnmp_opt import RCNMPConfig
 from rcnmp_opt.running.results import best_curve
 from rcnmp_opt.running.rundir import load_run
 
@@ -119,7 +121,7 @@ samples per generation as ``original``); ``"tasks"`` caps the variant's IV.B tas
 ``--variant-tasks`` (``literal``: 2, since a run takes 43 minutes on the 2-core CPU); ``"points"``
 the numbers of via points it runs (default two only); ``"budget"`` its rollouts (default 300)."""
 
-POPULATION = 20
+POPULATION = RCNMPConfig.via_points_paper().population_size
 """Candidates per generation of the via-point preset (10 sampled + 10 crossover, as the
 notebooks); a variant may set its own ``population_size``."""
 
@@ -266,7 +268,10 @@ def variant_lines(ivb: list[dict[str, Any]]) -> list[str]:
         "|---|" + "---:|" * len(tasks),
     ]
     for key in ("original", *variants):
-        label = next(r["label"] for r in two if r["key"] == key)
+        runs = [r for r in two if r["key"] == key]
+        label = runs[0]["label"]
+        if max(r["evaluations"] for r in runs) < VIA_BUDGET:  # a variant with a smaller budget
+            label += f" (after {max(r['evaluations'] for r in runs)})"
         lines.append(f"| {label} | " + " | ".join(cell(key, k) for k in tasks) + " |")
     return lines
 
@@ -290,15 +295,6 @@ def crossover_lines(ivb: list[dict[str, Any]]) -> list[str]:
     crossover, paired task by task over every number of points, after the same rollouts and
     after the same generations (the paper's Fig. 4 left does not say which its axis counts)."""
     lines: list[str] = []
-    errors: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # each run's curve, read once
-
-    def error(r: dict[str, Any], rollouts: int) -> float:
-        if r["out"] not in errors:
-            x, y = best_curve(load_run(r["out"], population=False))
-            errors[r["out"]] = (x, -y / r["env_kwargs"]["n_points"])
-        x, e = errors[r["out"]]
-        return float(e[np.searchsorted(x, rollouts, side="right") - 1])
-
     for with_, without in CROSSOVER_PAIRS:
         a, b = f"original+{with_}", f"original+{without}"
         runs = {
@@ -331,8 +327,8 @@ def crossover_lines(ivb: list[dict[str, Any]]) -> list[str]:
                 pairs = [(runs[a][t], runs[b][t]) for t in tasks]
                 if any(x["evaluations"] < ra or y["evaluations"] < rb for x, y in pairs):
                     continue  # beyond a run's budget
-                ea = [error(x, ra) for x, _ in pairs]
-                eb = [error(y, rb) for _, y in pairs]
+                ea = [_error_at(x, ra) for x, _ in pairs]
+                eb = [_error_at(y, rb) for _, y in pairs]
                 d = [u - v for u, v in zip(ea, eb, strict=True)]
                 lower = sum(u < v for u, v in zip(ea, eb, strict=True))
                 se = standard_error(d)
@@ -353,9 +349,23 @@ def _describe(row: dict[str, Any]) -> str:
     return f"IV.B {row['key']:26s} n={n} task {row['seed']}: error {-row['best_reward'] / n:.4f}"
 
 
-def _error_at(run: Any, rollouts: int, n_points: int) -> float:
-    x, y = best_curve(run)
-    return float(-y[np.searchsorted(x, rollouts, side="right") - 1] / n_points)
+@functools.cache
+def _error_curve(out: str, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """A run's best-so-far error per point against rollouts, read from its folder once for the
+    tables and the plot."""
+    x, y = best_curve(load_run(out, population=False))
+    return x, -y / n_points
+
+
+def _error_of(row: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_error_curve` of an IV.B row."""
+    return _error_curve(str(row["out"]), row["env_kwargs"]["n_points"])
+
+
+def _error_at(row: dict[str, Any], rollouts: int) -> float:
+    """An IV.B row's best error per point after ``rollouts`` rollouts."""
+    x, e = _error_of(row)
+    return float(e[np.searchsorted(x, rollouts, side="right") - 1])
 
 
 def _pm(values: Sequence[float], digits: int = 4) -> str:
@@ -389,7 +399,7 @@ def summarize(ivc: list[dict[str, Any]], ivb: list[dict[str, Any]]) -> list[dict
         for n in sorted({r["env_kwargs"]["n_points"] for r in ivb if r["key"] == key}):
             sel = [r for r in ivb if r["key"] == key and r["env_kwargs"]["n_points"] == n]
             final = [-r["best_reward"] / n for r in sel]
-            early = [_error_at(load_run(r["out"], population=False), EARLY, n) for r in sel]
+            early = [_error_at(r, EARLY) for r in sel]
             table.append(
                 {
                     "experiment": "IV.B",
@@ -502,11 +512,6 @@ def plot_ivb(ivb: list[dict[str, Any]], out: Path, variants: bool) -> None:
         if variants
         else [(None, "rollouts")]
     )
-    error = {}  # each run's best-so-far error per point, read once for every panel
-    for r in ivb:
-        if r["key"] in keys:
-            x, y = best_curve(load_run(r["out"], population=False))
-            error[r["out"]] = (x, -y / r["env_kwargs"]["n_points"])
     fig, axes = figure((6.0, 4.2), n_cols=len(panels))
     for ax, (n, unit) in zip(axes[0], panels, strict=True):
         ax.set_yscale("log")
@@ -515,7 +520,7 @@ def plot_ivb(ivb: list[dict[str, Any]], out: Path, variants: bool) -> None:
             if variants and n is None and len({r["env_kwargs"]["n_points"] for r in sel}) < 2:
                 continue  # the same runs as the two-point panel
             per = _population(key) if unit == "generations" else 1
-            curves = [(error[r["out"]][0] / per, error[r["out"]][1]) for r in sel]
+            curves = [(x / per, e) for x, e in map(_error_of, sel)]
             plot_band(ax, curves, f"{sel[0]['label']} ({len(sel)} tasks)", f"C{i}", lw=1.8)
         points = sorted(
             {r["env_kwargs"]["n_points"] for r in ivb if n in (None, r["env_kwargs"]["n_points"])}
