@@ -153,6 +153,10 @@ class GaussianSearch(BaseOptimizer):
         """The trajectory of the mean weights, shape (T, d)."""
         return self.basis.trajectory(self.mean, self.initial_trajectories[0])
 
+    def current_step_size(self) -> float:
+        """The search Gaussian's root mean variance over its parameters."""
+        return float(np.sqrt(np.trace(self.cov) / len(self.cov)))
+
     def _propose(self, n: int) -> list[Proposal]:
         chol = np.linalg.cholesky(self.cov)
         params = self.mean + self.rng.standard_normal((n, self.mean.size)) @ chol.T

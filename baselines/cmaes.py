@@ -215,6 +215,10 @@ class CMAES(BaseOptimizer):
         """pycma's current overall step size (metres)."""
         return float(self._es.sigma)
 
+    def current_step_size(self) -> float:
+        """pycma's sigma (:attr:`sigma`)."""
+        return self.sigma
+
     @property
     def mean_trajectory(self) -> np.ndarray:
         """The trajectory of the mean weights, shape (T, d)."""

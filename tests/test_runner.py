@@ -316,6 +316,18 @@ def test_rcnmp_runs_log_the_conditional_fidelity_and_plot_draws_it(tmp_path: Pat
     optimize(ENV, "cmaes", budget=40, seed=0, out=cma)
     assert all(row["fidelity"] is None for row in _history(cma))
 
+    # the step-size column: each algorithm's own step size for the next generation
+    assert rows[-1]["step_size"] == pytest.approx(opt.current_step_size())
+    assert all(0 < row["step_size"] <= opt.config.mutation.sigma for row in rows)  # capped
+    es = make_optimizer("cmaes", gym.make(ENV), seed=0)
+    optimize(ENV, es, budget=40, seed=0, out=tmp_path / "cma2")
+    sigmas = [row["step_size"] for row in _history(tmp_path / "cma2")]
+    assert sigmas[-1] == pytest.approx(es.sigma) and sigmas[0] != sigmas[-1]
+    reps = make_optimizer("reps", gym.make(ENV), seed=0)
+    optimize(ENV, reps, budget=40, seed=0, out=tmp_path / "reps")
+    last = _history(tmp_path / "reps")[-1]["step_size"]
+    assert last == pytest.approx(np.sqrt(np.trace(reps.cov) / len(reps.cov)))
+
     (tall,) = [p for p in plot_dir(out) if p.name == "learning_curve.png"]
     (short,) = [p for p in plot_dir(cma) if p.name == "learning_curve.png"]
     # a second row of panels below the learning curve: the fidelity against rollouts

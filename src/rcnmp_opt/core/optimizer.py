@@ -498,6 +498,11 @@ class BaseOptimizer(abc.ABC):
         """Candidates asked but not yet told, oldest first."""
         return list(self._pending.values())
 
+    def current_step_size(self) -> float | None:
+        """The search's step size for the next generation, in the algorithm's own units (the
+        history's ``step_size`` column); None where the algorithm has none."""
+        return None
+
     def run_callbacks(self) -> list[Any]:
         """Callbacks :func:`~rcnmp_opt.optimize` installs for runs of this optimizer (before
         the caller's): diagnostics an algorithm logs in the history. None by default."""

@@ -103,6 +103,9 @@ HISTORY_FIELDS: dict[str, str] = {
     "first_success": "rollouts told when the first success was told (null before)",
     "failed": "rollouts of this generation that raised or gave a non-finite reward",
     "failed_ids": "candidate ids of those rollouts",
+    "step_size": "the optimizer's step size for the next generation, in its own units (RC-NMP: "
+    "the mutation's; CMA-ES: pycma's sigma; REPS, DREPS: the Gaussian's root mean variance; "
+    "else null)",
     "fidelity": "RC-NMP only (else null): rcnmp_opt.rcnmp.diagnostics.conditional_fidelity "
     "after this generation's tell, one dict per reward quantile (0.25, 0.5, 0.75, 1.0)",
 }
@@ -882,6 +885,7 @@ class _Run:
             if o.success and self.first_success is None:
                 self.first_success = self.evaluations
         ok = rewards[~failed]
+        step = self.opt.current_step_size()
         row: dict[str, Any] = {
             "generation": self.generation,
             "evaluations": self.evaluations,
@@ -894,6 +898,7 @@ class _Run:
             "first_success": self.first_success,
             "failed": int(failed.sum()),
             "failed_ids": [f.candidate_id for f in failures],
+            "step_size": None if step is None else rundir.finite_or_none(step),
             "fidelity": None,
         }
         for columns in _call(cbs, "history_columns", self.opt):
