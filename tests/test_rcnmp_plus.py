@@ -645,12 +645,13 @@ def test_the_late_training_budget_applies_from_its_generation() -> None:
 
 
 def test_training_stops_early_once_the_window_loss_stops_falling() -> None:
-    from rcnmp_opt.rcnmp.optimizer import STOP_WINDOW
-
+    window = RCNMPConfig().training.stop_window
     base = dict(train_steps_first=30, train_steps=200, generations=3)
     eager = _told(train_stop_tolerance=1e9, **base)  # no window falls by that much
-    assert eager.last_train_steps == 2 * STOP_WINDOW  # the first comparison stops it
-    assert eager.trained_steps == 30 + 2 * 2 * STOP_WINDOW  # the first training is never cut
+    assert eager.last_train_steps == 2 * window  # the first comparison stops it
+    assert eager.trained_steps == 30 + 2 * 2 * window  # the first training is never cut
+    short = _told(train_stop_tolerance=1e9, train_stop_window=7, **base)
+    assert short.last_train_steps == 14  # windows of 7: the first comparison at step 14
     assert _told(train_stop_tolerance=None, **base).trained_steps == 30 + 2 * 200
     with pytest.raises(ValueError, match="train_stop_tolerance"):
         RCNMPConfig(train_stop_tolerance=-0.1)
@@ -668,6 +669,24 @@ def test_the_one_fifth_rule_grows_past_sigma_up_to_mutation_max() -> None:
     assert capped.step_size.sigma == 0.1
     with pytest.raises(ValueError, match="mutation_max must be at least mutation_sigma"):
         RCNMPConfig(mutation_sigma=0.2, mutation_max=0.1)
+
+
+def test_the_one_fifth_rules_target_sets_where_the_noise_holds() -> None:
+    from rcnmp_opt.rcnmp.strategies import OneFifthRule
+
+    settings = RCNMPConfig(mutation_success_target=0.1, mutation_adaptation_rate=2.0).mutation
+    rule = OneFifthRule(settings)
+    first = rule.sigma
+    rule.adapt(np.array([1.0] + [0.0] * 9), threshold=0.5)  # 1 of 10 succeeds: the target
+    assert rule.sigma == pytest.approx(first)
+    rule.adapt(np.zeros(10), threshold=0.5)  # none: shrinks by exp(-2 * 0.1 / 0.9)
+    assert rule.sigma == pytest.approx(first * np.exp(-2 * 0.1 / 0.9))
+    default = OneFifthRule(RCNMPConfig().mutation)
+    default.adapt(np.zeros(10), threshold=0.5)  # the 1/5 target: exp(-2 * 0.2 / 0.8)
+    assert default.sigma == pytest.approx(RCNMPConfig().mutation.sigma * np.exp(-0.5))
+    for bad in (0, 1, 1.5):
+        with pytest.raises(ValueError, match="mutation_success_target must be in"):
+            RCNMPConfig(mutation_success_target=bad)
 
 
 class _Scaled:

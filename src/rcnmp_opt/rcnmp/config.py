@@ -107,6 +107,7 @@ class TrainingSettings(SettingsGroup):
         "steps_late": "train_steps_late",
         "late_generation": "train_late_generation",
         "stop_tolerance": "train_stop_tolerance",
+        "stop_window": "train_stop_window",
         "elite_share": "train_elite_share",
         "normalization": "normalize_trajectories",
         "normalization_floor": "normalize_floor",
@@ -132,6 +133,8 @@ class TrainingSettings(SettingsGroup):
     """The first generation whose training uses ``steps_late`` (0-based; paper: 5)."""
     stop_tolerance: float | None = 0.05
     """Stop a warm-started training once its loss falls by less than this share (None: never)."""
+    stop_window: int = 20
+    """Steps per window of the early stop: mean losses of two windows in a row are compared."""
     reward_condition: Literal["value", "rank"] = "rank"
     """The network's reward input: the reward mapped onto [0, 1] ("value", paper) or its rank."""
     elite_share: float = 0.5
@@ -151,6 +154,7 @@ class TrainingSettings(SettingsGroup):
         check_int(self, "steps_late", 0, optional=True)
         check_int(self, "late_generation", 1)
         check_number(self, "stop_tolerance", optional=True)
+        check_positive_int(self, "stop_window")
         check_choice(self, "reward_condition", REWARD_CONDITIONS)
         check_fraction(self, "elite_share")
         check_choice(self, "normalization", NORMALIZATIONS)
@@ -241,6 +245,7 @@ class MutationSettings(SettingsGroup):
         "sigma_max": "mutation_max",
         "adaptation": "mutation_adaptation",
         "adaptation_rate": "mutation_adaptation_rate",
+        "success_target": "mutation_success_target",
         "shape": "mutation_shape",
         "shape_weight": "mutation_shape_weight",
         "knots": "mutation_knots",
@@ -263,6 +268,8 @@ class MutationSettings(SettingsGroup):
     """Noise follows the paper's schedule, or Rechenberg's 1/5th success rule."""
     adaptation_rate: float = 2.0
     """Log-step of the 1/5th rule when every candidate succeeds (minus a quarter: none does)."""
+    success_target: float = 0.2
+    """Success share at which the 1/5th rule holds the noise (1/5); below it the noise shrinks."""
     shape: Literal["isotropic", "elite", "elite_diagonal", "learned"] = "elite_diagonal"
     """Knots independent (paper), correlated as the elite differ (or only scaled so), or learned."""
     shape_weight: float = 0.5
@@ -290,6 +297,10 @@ class MutationSettings(SettingsGroup):
                 f"mutation_max must be at least mutation_sigma ({self.sigma}), got {self.sigma_max}"
             )
         check_choice(self, "adaptation", STEP_SIZES)
+        if not (isinstance(self.success_target, (int, float)) and 0 < self.success_target < 1):
+            raise ValueError(
+                f"mutation_success_target must be in (0, 1), got {self.success_target!r}"
+            )
         check_choice(self, "shape", NOISE_SHAPES)
         check_fraction(self, "shape_weight")
         check_positive_int(self, "knots")

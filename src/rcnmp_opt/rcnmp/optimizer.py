@@ -52,10 +52,6 @@ from rcnmp_opt.rcnmp.strategies import (
 
 __all__ = ["REFINE_ORIGIN", "RCNMPConfig", "RCNMPOptimizer"]
 
-STOP_WINDOW = 20
-"""Steps per window of ``training.stop_tolerance``'s early stop (the loss is compared window to
-window, since one mini-batch's loss is noisy)."""
-
 REFINE_ORIGIN = "best+mutation"
 """The origin of the refinement candidates (``population.refine_fraction``)."""
 
@@ -283,6 +279,10 @@ class RCNMPOptimizer(BaseOptimizer):
         by default, else fractions of each dimension's action range, :attr:`unit`)."""
         return self.step_size.scale(self.generation)
 
+    def current_step_size(self) -> float:
+        """The mutation's step size for the next generation (:meth:`current_mutation_scale`)."""
+        return float(self.current_mutation_scale())
+
     def elite_scale(self) -> float:
         """The elite samplers' latent noise, in posterior std units: ``elite_scale``, times the
         mutation's step size over its first one under ``elite_adaptation="step_size"``."""
@@ -419,8 +419,8 @@ class RCNMPOptimizer(BaseOptimizer):
 
     def _train(self, steps: int, tolerance: float | None = None) -> None:
         """``steps`` Adam steps on the buffer; with a ``tolerance``, stop early once the mean
-        loss of a window of :data:`STOP_WINDOW` steps is not below the previous window's by at
-        least that share of it."""
+        loss of a window of ``training.stop_window`` steps is not below the previous window's by
+        at least that share of it (windows, since one mini-batch's loss is noisy)."""
         t = self.config.training
         trajs_np = self.buffer.trajectories
         if self.normalizer.active:
@@ -449,8 +449,8 @@ class RCNMPOptimizer(BaseOptimizer):
             if tolerance is None:
                 continue
             window = window + total.detach()
-            if done % STOP_WINDOW == 0:
-                mean = window.item() / STOP_WINDOW
+            if done % t.stop_window == 0:
+                mean = window.item() / t.stop_window
                 if previous is not None and previous - mean < tolerance * abs(previous):
                     break
                 previous, window = mean, torch.zeros(())

@@ -300,8 +300,9 @@ class ScheduledStepSize:
 
 class OneFifthRule:
     """Rechenberg's 1/5th success rule (RC-NMP+): a candidate succeeds when it beats the elite's
-    worst reward; ``sigma *= exp(adaptation_rate * (p - 0.2) / 0.8)`` with ``p`` the share that
-    succeeded, kept in ``[sigma_min, sigma_max]`` (``sigma_max`` None: ``sigma``)."""
+    worst reward; ``sigma *= exp(adaptation_rate * (p - q) / (1 - q))`` with ``p`` the share that
+    succeeded and ``q`` the ``success_target`` (1/5), kept in ``[sigma_min, sigma_max]``
+    (``sigma_max`` None: ``sigma``)."""
 
     def __init__(self, settings: MutationSettings) -> None:
         self.settings = settings
@@ -317,7 +318,8 @@ class OneFifthRule:
     def adapt(self, rewards: np.ndarray, threshold: float) -> None:
         s = self.settings
         self.success_rate = float(np.mean(rewards > threshold))
-        step = s.adaptation_rate * (self.success_rate - 0.2) / 0.8
+        q = s.success_target
+        step = s.adaptation_rate * (self.success_rate - q) / (1 - q)
         top = s.sigma if s.sigma_max is None else s.sigma_max
         self.sigma = float(np.clip(self.sigma * np.exp(step), s.sigma_min, top))
 
