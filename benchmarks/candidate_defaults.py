@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 import time
@@ -92,6 +93,38 @@ def paired_verdict(candidate: Sequence[float], defaults: Sequence[float]) -> str
         return "level"
     mean, se = float(diff.mean()), standard_error(list(diff))
     return "level" if abs(mean) <= se else ("ahead" if mean > 0 else "behind")
+
+
+def pooled_z(differences: Sequence[Sequence[float]]) -> float:
+    """Stouffer's z of paired differences (candidate - defaults) over families: each family's
+    t statistic (mean over its standard error) as a one-sided p with n - 1 degrees of freedom,
+    that p as a standard normal quantile, their sum over the square root of their count.
+
+    A change that changes nothing gives a draw of N(0, 1), however small each family's sample;
+    a small loss in most families, each within its noise, gives a clearly negative z. Families
+    of one instance are left out; all differences zero count as z = 0."""
+    from scipy import stats
+
+    zs = []
+    for d in differences:
+        d = np.asarray(d, float)
+        if len(d) < 2:
+            continue
+        mean, se = float(d.mean()), standard_error(list(d))
+        t = 0.0 if mean == 0 else (mean / se if se > 0 else math.copysign(math.inf, mean))
+        p = float(np.clip(stats.t.cdf(t, len(d) - 1), 1e-12, 1 - 1e-12))
+        zs.append(float(stats.norm.ppf(p)))
+    return float(sum(zs) / math.sqrt(len(zs))) if zs else 0.0
+
+
+def chance_of_some_behind(sizes: Sequence[int]) -> float:
+    """The probability that a change that changes nothing is paired behind (:func:`
+    paired_verdict`) on at least one of families of these instance counts, by chance alone:
+    each family's t statistic below -1, with n - 1 degrees of freedom, independently."""
+    from scipy import stats
+
+    level = [1 - float(stats.t.cdf(-1, n - 1)) for n in sizes if n >= 2]
+    return 1 - math.prod(level)
 
 
 SCREEN = tuple(range(200, 220))
@@ -240,6 +273,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ]
     counts = {"ahead": 0, "level": 0, "behind": 0}
     paired_counts = dict(counts)
+    differences = []
     for family in judged:
         d = [r for r in rows if r["key"] == f"{family}|default"]
         c = [r for r in rows if r["key"] == f"{family}|candidate"]
@@ -250,6 +284,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         pv = paired_verdict(cb, db)
         paired_counts[pv] += 1
         diff = [x - y for x, y in zip(cb, db, strict=True)]
+        differences.append(diff)
         lines.append(
             f"| {family} | {len(d)} | {np.mean(db):.4g} ± {standard_error(db):.2g} | "
             f"{np.mean(cb):.4g} ± {standard_error(cb):.2g} | {v} | {wins}/{len(d)} | "
@@ -260,8 +295,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "",
         f"Ahead on {counts['ahead']}, level on {counts['level']}, behind on {counts['behind']} "
         f"of {len(judged)} families and user tasks; paired: ahead on {paired_counts['ahead']}, "
-        f"level on {paired_counts['level']}, behind on {paired_counts['behind']}. Settings per "
-        "family: " + "; ".join(f"{k} {v}" for k, v in chosen.items()) + ".",
+        f"level on {paired_counts['level']}, behind on {paired_counts['behind']}; pooled paired "
+        f"z {pooled_z(differences):+.2f} (Stouffer over the {len(judged)}: a change that changes "
+        "nothing draws it from N(0, 1), and is paired behind somewhere with probability "
+        f"{chance_of_some_behind([len(d) for d in differences]):.2f}). Settings per family: "
+        + "; ".join(f"{k} {v}" for k, v in chosen.items())
+        + ".",
         "",
     ]
     text = "\n".join(lines)

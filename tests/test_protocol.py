@@ -146,6 +146,19 @@ def test_a_candidate_default_is_judged_on_the_tuning_split_only(tmp_path: Path) 
     assert cand.paired_verdict(defaults, candidate) == "ahead"
     assert cand.paired_verdict([0.9, 2.1, 2.9, 4.1], defaults) == "level"
     assert cand.paired_verdict([5.0], [1.0]) == "level"  # one instance: no spread to judge by
+    # Pooled over families: small losses each within its noise add up to a clear verdict.
+    small_loss = [[-0.2, 0.1, -0.1, 0.0], [-0.3, 0.2, -0.1, -0.05, 0.05]] * 8
+    assert all(cand.paired_verdict(d, [0.0] * len(d)) == "level" for d in small_loss)
+    assert cand.pooled_z(small_loss) < -2
+    assert cand.pooled_z([[-x for x in d] for d in small_loss]) == pytest.approx(
+        -cand.pooled_z(small_loss))  # fmt: skip
+    from scipy import stats
+
+    t = np.mean(small_loss[0]) / (np.std(small_loss[0], ddof=1) / 2)  # one family: its t as a z
+    assert cand.pooled_z(small_loss[:1]) == pytest.approx(stats.norm.ppf(stats.t.cdf(t, 3)))
+    assert cand.pooled_z([[0.0, 0.0], [1.0]]) == 0.0  # identical runs; one instance left out
+    assert cand.chance_of_some_behind([9]) == pytest.approx(stats.t.cdf(-1, 8))
+    assert 0.75 < cand.chance_of_some_behind([9] * 6 + [3, 3]) < 0.85  # the screen's usual split
     # The user tasks: relative values resolved on their own action boxes, seeds off the splits.
     assert cand.user_tasks.action_range("arm") == pytest.approx(2 * math.pi)  # radians
     assert cand.user_tasks.action_range("reacher") == pytest.approx(2.0)  # N m
@@ -218,3 +231,29 @@ def test_the_crossover_table_pairs_tasks_by_rollouts_and_by_generations(monkeypa
     assert "300 rollouts" not in by_count  # beyond the variant's budget
     assert "| 0/3 |" not in by_count["2 generations"] and "| 3/3 |" in by_count["2 generations"]
     assert "15 generations" in by_count
+
+
+def test_refinement_traces_read_the_second_half_of_a_run(tmp_path: Path) -> None:
+    rt = benchmark_script("refinement_traces")
+    rows = [
+        {"evaluations": 20 * (g + 1), "best_reward": -10.0 + g, "step_size": 0.2 * 0.9**g,
+         "fidelity": [{"quantile": 0.5, "distance": 9.0}, {"quantile": 1.0, "distance": g}]}
+        for g in range(20)
+    ]  # fmt: skip
+    rows[15]["step_size"] = rows[14]["step_size"] * 2  # one growth in the second half
+    t = rt.trace(rows)
+    assert t["best_half"] == -1.0 and t["best_end"] == 9.0  # row 9: 200 of 400 rollouts
+    assert t["refined"] == pytest.approx(10.0)
+    assert t["step_half"] == pytest.approx(0.9**9) and t["step_end"] == pytest.approx(0.9**19)
+    assert t["grew"] == pytest.approx(1 / 10)  # one of the ten steps after row 9
+    assert t["fidelity"] == pytest.approx(np.mean(range(9, 20)))  # q = 1 only, rows 9-19
+    no_fid = rt.trace([{**r, "fidelity": None} for r in rows])
+    assert math.isnan(no_fid["fidelity"])
+    # RC-NMP+ with its defaults, CMA-ES with its tuned settings: the promise's comparison
+    assert rt.settings_of("bottle_ur10", "rcnmp", ROOT / "benchmarks" / "tuned") == {}
+    tuned = rt.read_tuned(ROOT / "benchmarks" / "tuned" / "bottle_ur10.toml")["cmaes"]
+    assert rt.settings_of("bottle_ur10", "cmaes", ROOT / "benchmarks" / "tuned") == tuned
+    lines = rt.summary_lines({"bottle_ur10": {"rcnmp": [t, t], "cmaes": [no_fid, no_fid]}})
+    assert lines[2].startswith("| bottle_ur10 | RC-NMP+ (default) | -1 ± 0 | 9 ± 0 | 10 ± 0 |")
+    assert lines[3].endswith("| 10% |  |")  # CMA-ES: no fidelity column
+    assert rt.plot({"bottle_ur10": {"rcnmp": [t], "cmaes": [no_fid]}}, tmp_path / "t.png").is_file()
