@@ -330,5 +330,11 @@ def test_rcnmp_runs_log_the_conditional_fidelity_and_plot_draws_it(tmp_path: Pat
 
     (tall,) = [p for p in plot_dir(out) if p.name == "learning_curve.png"]
     (short,) = [p for p in plot_dir(cma) if p.name == "learning_curve.png"]
-    # a second row of panels below the learning curve: the fidelity against rollouts
-    assert imread(tall).shape[0] > 1.8 * imread(short).shape[0]
+    # rows of panels below the learning curve: the fidelity (RC-NMP only), the step size (both)
+    assert imread(tall).shape[0] > 1.4 * imread(short).shape[0]
+    from rcnmp_opt.running.results import step_size_curve
+    from rcnmp_opt.running.rundir import load_run
+
+    x, share = step_size_curve(load_run(cma, population=False))
+    assert share[0] == 1.0 and share[-1] == pytest.approx(sigmas[-1] / sigmas[0])
+    assert x.tolist() == [row["evaluations"] for row in _history(cma)]

@@ -3,7 +3,8 @@
 :func:`plot_dir` takes a run folder (written by :func:`rcnmp_opt.running.runner.optimize`) or a
 folder of runs (written by ``rcnmp-opt compare``) and writes ``learning_curve.png`` (best reward vs
 rollouts; mean with a standard-error band over seeds; for RC-NMP runs a second row with the
-conditional fidelity logged per generation) and ``population.png`` (the last
+conditional fidelity logged per generation; a last row with the step size, where the runs logged
+one) and ``population.png`` (the last
 generation's executed paths over the scene: bottles with their collision discs, start and goal,
 the two S modes in two colours; or the trajectories and the via points).
 """
@@ -18,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from rcnmp_opt.core.rollout import rollout
-from rcnmp_opt.running.results import best_curve, fidelity_curve, mean_curve
+from rcnmp_opt.running.results import best_curve, fidelity_curve, mean_curve, step_size_curve
 from rcnmp_opt.running.rundir import RunData, find_runs, load_run
 
 __all__ = [
@@ -390,10 +391,13 @@ def plot_learning_curves(runs: Sequence[RunData], path: str | os.PathLike[str]) 
     mean over seeds with a band of one standard error). A single run also shows each
     generation's mean reward. When runs logged the conditional fidelity (RC-NMP), a second row
     shows it below each panel: at the best reward (solid, mean over seeds) and at the median
-    reward (dotted), with the spread of the decoded samples at the best reward (dashed)."""
+    reward (dotted), with the spread of the decoded samples at the best reward (dashed). When
+    runs logged a step size (RC-NMP, CMA-ES, REPS, DREPS), a last row shows it as a share of
+    its first, on a log scale."""
     groups = _groups(runs)
     has_fidelity = any(fidelity_curve(r)[0].size for r in runs)
-    fig, axes = _figure(2 if has_fidelity else 1, len(groups), (6.0, 4.2))
+    has_steps = any(step_size_curve(r)[0].size for r in runs)
+    fig, axes = _figure(1 + has_fidelity + has_steps, len(groups), (6.0, 4.2))
     colors: dict[str, str] = {}
     palette = [f"C{i}" for i in range(10)]
     for ax, (env_id, algos) in zip(axes[0], groups.items(), strict=True):
@@ -438,8 +442,11 @@ def plot_learning_curves(runs: Sequence[RunData], path: str | os.PathLike[str]) 
         ax.set_ylabel("best reward so far (higher is better)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize="x-small", loc="lower right")
+        column = list(groups).index(env_id)
         if has_fidelity:
-            _draw_fidelity(axes[1, list(groups).index(env_id)], algos, colors)
+            _draw_fidelity(axes[1, column], algos, colors)
+        if has_steps:
+            _draw_step_sizes(axes[-1, column], algos, colors)
     many = any(len(m) > 1 for a in groups.values() for m in a.values())
     fig.suptitle(
         "Learning curves" + (": mean ± standard error over seeds" if many else ""),
@@ -447,6 +454,30 @@ def plot_learning_curves(runs: Sequence[RunData], path: str | os.PathLike[str]) 
     )
     fig.savefig(path)
     return Path(path)
+
+
+def _draw_step_sizes(ax: Any, algos: dict[str, list[RunData]], colors: dict[str, str]) -> None:
+    """Each algorithm's step size as a share of its first (mean over seeds), log scale."""
+    drawn = False
+    for algo, members in algos.items():
+        curves = [c for c in (step_size_curve(r) for r in members) if c[0].size]
+        if curves:
+            grid, mean, _, _ = mean_curve(curves)
+            ax.plot(grid, mean, color=colors[algo], lw=1.5, drawstyle="steps-post", label=algo)
+            drawn = True
+    ax.set_xlim(left=0)
+    ax.set_xlabel("rollouts")
+    ax.set_ylabel("step size / its first")
+    ax.set_title(
+        "step size for the next generation, in each algorithm's own units, as a share of its first",
+        fontsize="x-small",
+    )
+    ax.grid(alpha=0.3)
+    if drawn:
+        ax.set_yscale("log")
+        ax.legend(fontsize="x-small", loc="lower left")
+    else:
+        ax.text(0.5, 0.5, "not logged by these algorithms", ha="center", transform=ax.transAxes)
 
 
 def _draw_fidelity(ax: Any, algos: dict[str, list[RunData]], colors: dict[str, str]) -> None:

@@ -28,6 +28,7 @@ __all__ = [
     "fidelity_entry",
     "mean_curve",
     "standard_error",
+    "step_size_curve",
     "summarize",
     "write_summary_csv",
     "write_summary_md",
@@ -73,6 +74,17 @@ def fidelity_curve(
             x.append(row["evaluations"])
             y.append(entry[key])
     return np.array(x, dtype=np.float64), np.array(y, dtype=np.float64)
+
+
+def step_size_curve(run: RunData) -> tuple[np.ndarray, np.ndarray]:
+    """``(rollouts (G,), step size (G,))`` of the history column ``step_size``, as a share of
+    the run's first logged step size; rows without one, or with 0 (a log scale cannot show
+    it), are left out, and a run whose optimizer logs none gives empty arrays."""
+    rows = [(r["evaluations"], r["step_size"]) for r in run.history if r.get("step_size")]
+    if not rows or rows[0][1] <= 0:
+        return np.zeros(0), np.zeros(0)
+    x, s = np.array(rows, dtype=np.float64).T
+    return x, s / s[0]
 
 
 def mean_curve(
