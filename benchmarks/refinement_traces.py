@@ -19,8 +19,15 @@ same jobs as the protocol's test runs: RC-NMP+'s defaults and CMA-ES's tuned set
 Writes ``<out>/summary.md`` and ``<out>/traces.png`` (per family: best reward and step size
 against rollouts, mean over the instances). Choosing nothing, it may use the test split.
 
+``--set KEY=VALUE`` (repeatable, as ``candidate_defaults.py``'s; ``rel:X`` relative to the
+action range) runs RC-NMP+ with those settings instead of its defaults: the test-split figures
+of a candidate default already chosen on the tuning split (``summary-<name>.md``,
+``traces-<name>.png``; the CMA-ES runs are shared).
+
     .venv/bin/python benchmarks/refinement_traces.py --jobs 2
     .venv/bin/python benchmarks/refinement_traces.py --families bottle_ur10 --instances 3
+    .venv/bin/python benchmarks/refinement_traces.py --jobs 2 --set initial_knots=4 \
+        --families bottle_passing,bottle_ur10,bottle_slalom,arm_via_points,open_loop_pusher
 """
 
 from __future__ import annotations
@@ -35,7 +42,8 @@ from typing import Any
 import numpy as np
 from _common import command_line, figure, machine_line, names_in, run_jobs, save_png
 from _common import standard_error as se_of
-from protocol import FAMILIES, _describe, _job, _tag, read_tuned
+from candidate_defaults import parse_settings
+from protocol import FAMILIES, _describe, _job, _tag, action_range, read_tuned, resolve
 
 from rcnmp_opt.running.rundir import load_run
 
@@ -43,10 +51,16 @@ METHODS = {"rcnmp": ("RC-NMP+", "default"), "cmaes": ("CMA-ES", "tuned")}
 """method -> (label, which settings): RC-NMP+'s defaults against CMA-ES tuned, as the promise."""
 
 
-def settings_of(family: str, method: str, tuned_dir: Path) -> dict[str, Any]:
-    """The settings the protocol's promise table compares: RC-NMP+'s defaults, CMA-ES's tuned."""
+def settings_of(
+    family: str, method: str, tuned_dir: Path, candidate: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The settings the protocol's promise table compares: RC-NMP+'s defaults (or the
+    ``candidate``'s settings, relative values resolved on the family), CMA-ES's tuned."""
     if METHODS[method][1] == "default":
-        return {}
+        if not candidate:
+            return {}
+        f = FAMILIES[family]
+        return resolve(candidate, action_range(f.env, f.kwargs(f.test[0])))
     return read_tuned(tuned_dir / f"{family}.toml").get(method, {})
 
 
@@ -85,8 +99,10 @@ def _fmt(values: Sequence[float], digits: str = ".3g") -> str:
     return f"{np.mean(v):{digits}} ± {se_of(v):.2g}"
 
 
-def summary_lines(traces: dict[str, dict[str, list[dict[str, Any]]]]) -> list[str]:
-    """The table: one row per family and method."""
+def summary_lines(
+    traces: dict[str, dict[str, list[dict[str, Any]]]], rcnmp_label: str = "default"
+) -> list[str]:
+    """The table: one row per family and method (RC-NMP+'s settings named ``rcnmp_label``)."""
     lines = [
         "| family | method | best at half the budget | best at the budget | refinement in the "
         "second half | step size at half / at the end (share of the first) | generations the "
@@ -95,7 +111,8 @@ def summary_lines(traces: dict[str, dict[str, list[dict[str, Any]]]]) -> list[st
     ]
     for family, by_method in traces.items():
         for method, runs in by_method.items():
-            label = f"{METHODS[method][0]} ({METHODS[method][1]})"
+            kind = rcnmp_label if method == "rcnmp" else METHODS[method][1]
+            label = f"{METHODS[method][0]} ({kind})"
             half = float(np.median([r["step_half"] for r in runs]))
             end = float(np.median([r["step_end"] for r in runs]))
             fid = _fmt([r["fidelity"] for r in runs]) if method == "rcnmp" else ""
@@ -108,7 +125,9 @@ def summary_lines(traces: dict[str, dict[str, list[dict[str, Any]]]]) -> list[st
     return lines
 
 
-def plot(traces: dict[str, dict[str, list[dict[str, Any]]]], path: Path) -> Path:
+def plot(
+    traces: dict[str, dict[str, list[dict[str, Any]]]], path: Path, rcnmp_label: str = "default"
+) -> Path:
     """Per family: the mean best reward and the mean step size (share of the first) against
     rollouts, RC-NMP+ and CMA-ES."""
     fig, axes = figure((4.6, 2.6), len(traces), 2)
@@ -116,7 +135,8 @@ def plot(traces: dict[str, dict[str, list[dict[str, Any]]]], path: Path) -> Path
     for (family, by_method), (ax_best, ax_step) in zip(traces.items(), axes, strict=True):
         low = []
         for method, runs in by_method.items():
-            label = f"{METHODS[method][0]} ({METHODS[method][1]})"
+            kind = rcnmp_label if method == "rcnmp" else METHODS[method][1]
+            label = f"{METHODS[method][0]} ({kind})"
             grid = runs[0]["evaluations"]
             n = min(len(r["evaluations"]) for r in runs)
             for ax, key in ((ax_best, "best"), (ax_step, "step")):
@@ -141,7 +161,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--keep", action="store_true", help="reuse runs made by other package code")
     p.add_argument("--out", default="benchmarks/results/traces")
     p.add_argument("--tuned", default="benchmarks/tuned")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="RC-NMP+ settings"
+    )
     args = p.parse_args(argv)
+    candidate = parse_settings(args.set)
     families = names_in(args.families, FAMILIES, "families")
     if args.instances is not None and args.instances < 1:
         raise SystemExit(f"--instances must be a positive count, got {args.instances}")
@@ -150,7 +174,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for family in families:
         f = FAMILIES[family]
         for method in METHODS:
-            s = settings_of(family, method, Path(args.tuned))
+            s = settings_of(family, method, Path(args.tuned), candidate)
             for seed in f.test[: args.instances]:
                 jobs.append((f"{family}|{method}", _job(family, f, method, s, seed, _tag(s), out)))
     print(f"{len(jobs)} runs on the test split of {len(families)} families", flush=True)
@@ -165,8 +189,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise SystemExit(f"{job.out}: a history without step sizes (made before they were "
                              "logged); run again without --keep")  # fmt: skip
         traces.setdefault(family, {}).setdefault(method, []).append(trace(history))
+    name = "-".join(a.replace("=", "-") for a in args.set)
+    label = ", ".join(args.set) if args.set else "default"
     lines = [
-        "# Refinement traces: RC-NMP+ (defaults) and CMA-ES (tuned) on the test split",
+        f"# Refinement traces: RC-NMP+ ({label}) and CMA-ES (tuned) on the test split",
         "",
         f"`{command_line('refinement_traces.py', argv)}`: {len(rows)} runs, "
         f"{sum(not r['reused'] for r in rows)} run now, {wall / 60:.1f} min. {machine_line()}.",
@@ -176,12 +202,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         "generation's (median over the instances). Fidelity: distance from RC-NMP+'s decoded "
         "trajectories for the best reward to the best trajectory, trajectory units.",
         "",
-        *summary_lines(traces),
+        *summary_lines(traces, label),
         "",
     ]
     out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.md").write_text("\n".join(lines))
-    plot(traces, out / "traces.png")
+    suffix = f"-{name}" if name else ""
+    (out / f"summary{suffix}.md").write_text("\n".join(lines))
+    plot(traces, out / f"traces{suffix}.png", label)
     print("\n".join(lines))
     return 0
 

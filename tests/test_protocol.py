@@ -253,6 +253,14 @@ def test_refinement_traces_read_the_second_half_of_a_run(tmp_path: Path) -> None
     assert rt.settings_of("bottle_ur10", "rcnmp", ROOT / "benchmarks" / "tuned") == {}
     tuned = rt.read_tuned(ROOT / "benchmarks" / "tuned" / "bottle_ur10.toml")["cmaes"]
     assert rt.settings_of("bottle_ur10", "cmaes", ROOT / "benchmarks" / "tuned") == tuned
+    cand = {"initial_knots": 4, "initial_noise": ("rel", 0.1)}  # a candidate: resolved per family
+    f = rt.FAMILIES["bottle_ur10"]
+    scale = rt.action_range(f.env, f.kwargs(f.test[0]))
+    assert rt.settings_of("bottle_ur10", "rcnmp", ROOT / "benchmarks" / "tuned", cand) == {
+        "initial_knots": 4, "initial_noise": pytest.approx(0.1 * scale)}  # fmt: skip
+    assert rt.settings_of("bottle_ur10", "cmaes", ROOT / "benchmarks" / "tuned", cand) == tuned
+    labelled = rt.summary_lines({"bottle_ur10": {"rcnmp": [t]}}, "initial_knots=4")
+    assert labelled[2].startswith("| bottle_ur10 | RC-NMP+ (initial_knots=4) |")
     lines = rt.summary_lines({"bottle_ur10": {"rcnmp": [t, t], "cmaes": [no_fid, no_fid]}})
     assert lines[2].startswith("| bottle_ur10 | RC-NMP+ (default) | -1 ± 0 | 9 ± 0 | 10 ± 0 |")
     assert lines[3].endswith("| 10% |  |")  # CMA-ES: no fidelity column
