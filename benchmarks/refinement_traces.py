@@ -64,6 +64,12 @@ def settings_of(
     return read_tuned(tuned_dir / f"{family}.toml").get(method, {})
 
 
+def _label(method: str, rcnmp_label: str) -> str:
+    """``RC-NMP+ (<its settings>)`` or ``CMA-ES (tuned)``, for the table and the figure."""
+    kind = rcnmp_label if method == "rcnmp" else METHODS[method][1]
+    return f"{METHODS[method][0]} ({kind})"
+
+
 def trace(history: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """One run's figures from its history rows (see the module's docstring)."""
     evals = np.array([r["evaluations"] for r in history], float)
@@ -111,8 +117,7 @@ def summary_lines(
     ]
     for family, by_method in traces.items():
         for method, runs in by_method.items():
-            kind = rcnmp_label if method == "rcnmp" else METHODS[method][1]
-            label = f"{METHODS[method][0]} ({kind})"
+            label = _label(method, rcnmp_label)
             half = float(np.median([r["step_half"] for r in runs]))
             end = float(np.median([r["step_end"] for r in runs]))
             fid = _fmt([r["fidelity"] for r in runs]) if method == "rcnmp" else ""
@@ -135,8 +140,7 @@ def plot(
     for (family, by_method), (ax_best, ax_step) in zip(traces.items(), axes, strict=True):
         low = []
         for method, runs in by_method.items():
-            kind = rcnmp_label if method == "rcnmp" else METHODS[method][1]
-            label = f"{METHODS[method][0]} ({kind})"
+            label = _label(method, rcnmp_label)
             grid = runs[0]["evaluations"]
             n = min(len(r["evaluations"]) for r in runs)
             for ax, key in ((ax_best, "best"), (ax_step, "step")):
