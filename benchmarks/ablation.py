@@ -20,7 +20,9 @@ that equals an earlier variant's (a change the default does not use on that task
 that variant's folder. A finished run of the same job and package code (the sweep's
 ``job.json``) is reused, an unfinished one resumed: a killed ablation rerun with the same command
 redoes only what is missing (``--keep``: reuse runs made by other package code; ``--fresh``:
-redo everything).
+redo everything). ``--via-rows CSV`` takes the via-point rows from an earlier call's
+``runs.csv`` instead of running them, for a change that leaves every via-point config as it was
+(the summary names the file).
 
 Writes ``summary.md``, ``summary.csv`` and ``runs.csv`` (one row per run, read back from the run
 folders) under ``--out`` and prints the table.
@@ -32,6 +34,7 @@ folders) under ``--out`` and prints the table.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import platform
@@ -222,13 +225,42 @@ def summarize(
     return table
 
 
-def markdown(table: list[dict[str, Any]], command: str) -> str:
+def earlier_via_rows(path: Path, names: list[str], tasks: int) -> list[dict[str, Any]]:
+    """The via-point rows of ``names`` for tasks ``0 .. tasks-1`` from an earlier call's
+    ``runs.csv``, typed as :func:`run_row` makes them; ``SystemExit`` naming what is missing."""
+    try:
+        with path.open(newline="") as f:
+            found = [r for r in csv.DictReader(f) if r["task"] != "bottle"]
+    except (OSError, KeyError) as e:
+        raise SystemExit(f"--via-rows {path}: expected an ablation runs.csv ({e})") from e
+    rows, missing = [], []
+    for name in names:
+        mine = {int(r["seed"]): r for r in found if r["variant"] == name}
+        missing += [f"{name} task {k}" for k in range(tasks) if k not in mine]
+        for k in range(tasks):
+            if k in mine:
+                r = mine[k]
+                rows.append({"variant": name, "task": r["task"], "seed": k, "success": None,
+                             "first_success": None, "best_reward": float(r["best_reward"]),
+                             "error_per_point": float(r["error_per_point"]),
+                             "seconds": float(r["seconds"])})  # fmt: skip
+    if missing:
+        raise SystemExit(f"--via-rows {path} lacks {len(missing)} via-point runs: {missing[:5]}")
+    return rows
+
+
+def markdown(table: list[dict[str, Any]], command: str, via_rows: str | None = None) -> str:
     lines = [
         "# RC-NMP+ ablation",
         "",
         f"Command: `{command}`  ",
         f"Machine: {platform.machine()}, {platform.python_version()}; budgets: bottle "
-        f"{BOTTLE_BUDGET} rollouts, via points {VIA_BUDGET} rollouts.",
+        f"{BOTTLE_BUDGET} rollouts, via points {VIA_BUDGET} rollouts."
+        + (
+            f" Via-point rows from an earlier call's `{via_rows}` (not run again)."
+            if via_rows
+            else ""
+        ),
         "",
         "| variant | bottle successes | median rollouts to 1st success | mean best reward "
         "| via error per point (± s.e.) | via minus default, paired (± s.e.) | s per run |",
@@ -278,6 +310,10 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="reuse finished runs of the same job even if the package's code changed",
     )
+    parser.add_argument(
+        "--via-rows",
+        help="take the via-point rows from this earlier runs.csv instead of running them",
+    )
     parser.add_argument("--out", default="benchmarks/results/ablation")
     args = parser.parse_args(argv)
     all_variants = variants()
@@ -286,12 +322,13 @@ def main(argv: list[str] | None = None) -> None:
     if unknown:
         raise SystemExit(f"unknown variants {unknown}; known: {list(all_variants)}")
     out = Path(args.out)
+    earlier = earlier_via_rows(Path(args.via_rows), names, args.tasks) if args.via_rows else []
     planned = [
         (name, make_job(name, config, task, seed, out, args.full_budget))
         for name in names
         for task, config, n in (
             ("bottle", all_variants[name][0], args.seeds),
-            ("via", all_variants[name][1], args.tasks),
+            ("via", all_variants[name][1], 0 if args.via_rows else args.tasks),
         )
         for seed in range(n)
     ]
@@ -311,12 +348,13 @@ def main(argv: list[str] | None = None) -> None:
         run_row(name, by_identity[json.dumps(job.identity(), sort_keys=True)], args.full_budget)
         for name, job in planned
     ]
+    rows += earlier
     table = summarize(rows, names, as_default(all_variants))
     out.mkdir(parents=True, exist_ok=True)
     write_csv(rows, out / "runs.csv", nan=None)
     write_csv(table, out / "summary.csv", nan=None)
     command = command_line("ablation.py", argv)
-    text = markdown(table, command)
+    text = markdown(table, command, args.via_rows)
     (out / "summary.md").write_text(text)
     print(text)
 

@@ -265,3 +265,35 @@ def test_refinement_traces_read_the_second_half_of_a_run(tmp_path: Path) -> None
     assert lines[2].startswith("| bottle_ur10 | RC-NMP+ (default) | -1 ± 0 | 9 ± 0 | 10 ± 0 |")
     assert lines[3].endswith("| 10% |  |")  # CMA-ES: no fidelity column
     assert rt.plot({"bottle_ur10": {"rcnmp": [t], "cmaes": [no_fid]}}, tmp_path / "t.png").is_file()
+
+
+def test_the_ablation_takes_via_rows_from_an_earlier_call_and_names_what_is_missing(
+    tmp_path: Path,
+) -> None:
+    ab = benchmark_script("ablation")
+    path = tmp_path / "runs.csv"
+    rows: list[dict[str, object]] = []
+    for v in (ab.DEFAULT, "CMA-ES"):
+        for k in range(3):
+            n = 2 + k % 4
+            rows.append(dict(variant=v, task=f"via{n}", seed=k, success="", first_success="",
+                             best_reward=-0.1 * (k + 1), error_per_point=0.1 * (k + 1) / n,
+                             seconds=2.0))  # fmt: skip
+    bottle = dict(variant=ab.DEFAULT, task="bottle", seed=0, success="True", first_success="24")
+    rows.append({**bottle, "best_reward": "", "error_per_point": "", "seconds": 1.0})
+    ab.write_csv(rows, path)
+    got = ab.earlier_via_rows(path, [ab.DEFAULT, "CMA-ES"], 3)
+    assert [(r["variant"], r["seed"]) for r in got] == [
+        (v, k) for v in (ab.DEFAULT, "CMA-ES") for k in range(3)
+    ]  # the bottle row is not taken; the via rows typed as run_row makes them
+    assert got[1]["error_per_point"] == pytest.approx(0.2 / 3) and got[1]["success"] is None
+    with pytest.raises(SystemExit, match=r"lacks 2 via-point runs.*CMA-ES task 3"):
+        ab.earlier_via_rows(path, [ab.DEFAULT, "CMA-ES"], 4)
+    with pytest.raises(SystemExit, match=r"expected an ablation runs\.csv"):
+        ab.earlier_via_rows(tmp_path / "none.csv", [ab.DEFAULT], 1)
+    # a call that runs no via point reads them back into the same table, and says so
+    same = {ab.DEFAULT: (False, False), "CMA-ES": (False, False)}
+    table = ab.summarize(got, [ab.DEFAULT, "CMA-ES"], same)
+    assert table[1]["via_tasks"] == 3 and table[1]["via_minus_default"] == pytest.approx(0.0)
+    text = ab.markdown(table, "python benchmarks/ablation.py", str(path))
+    assert f"Via-point rows from an earlier call's `{path}` (not run again)." in text
