@@ -40,11 +40,13 @@ RANGE = {  # noise in fractions of the action range
     "mutation_min": 0.005,
     "normalize_floor": 0.005,
 }
-ISOTROPIC = {"mutation_shape": "isotropic"}  # the defaults before the elite-scaled knots
+SIX_KNOTS = {"initial_knots": 6}  # the defaults before the smoother first population
+ISOTROPIC = {**SIX_KNOTS, "mutation_shape": "isotropic"}  # before the elite-scaled knots
 EIGHT_KNOTS = {**ISOTROPIC, "mutation_knots": 8, "mutation_adaptation_rate": 1.0}  # before 5, 2
 SLOW = {**EIGHT_KNOTS, "mutation_adaptation_rate": 0.5, "elite_latent_adaptation": "fixed"}
 VARIANTS: dict[str, dict[str, Any]] = {
     "rcnmp": {},
+    "rcnmp-six-knots": SIX_KNOTS,  # the defaults before 4 first knots (12/2026)
     "rcnmp-isotropic": ISOTROPIC,  # the defaults before the elite-scaled knots (12/2026)
     "rcnmp-eight-knots": EIGHT_KNOTS,  # the defaults before 5 knots and log-step 2 (12/2026)
     "rcnmp-slow": SLOW,  # the defaults before the faster step size (12/2026)

@@ -745,3 +745,18 @@ def test_action_range_units_optimize_the_same_in_any_unit_system() -> None:
     np.testing.assert_allclose(milli[0], base[0], rtol=0, atol=1e-12)
     absolute, _ = _scaled_run(8.0, 1, units="trajectory")
     assert not np.allclose(absolute[0], _scaled_run(1.0, 1, units="trajectory")[0][0])
+
+
+def test_a_mutation_degree_the_first_knots_cannot_carry_names_the_fix() -> None:
+    with pytest.raises(
+        ValueError, match=r"\[1, 3\], got 4 \(raise initial_knots, or set it to None"
+    ):
+        RCNMPConfig(mutation_knots=8, mutation_degree=4)
+    assert (
+        RCNMPConfig(mutation_knots=8, mutation_degree=4, initial_knots=None).get("initial_knots")
+        is None
+    )
+    assert (
+        RCNMPConfig(mutation_knots=8, mutation_degree=4, initial_knots=6).get("mutation_degree")
+        == 4
+    )

@@ -282,7 +282,7 @@ class MutationSettings(SettingsGroup):
     """Noise of crossover children relative to decoded samples' (paper: 1)."""
     initial_sigma: float | None = 0.15
     """Noise of the first population's variants of the initial trajectory (None: sigma)."""
-    initial_knots: int | None = 6
+    initial_knots: int | None = 4
     """Noise knots of the first population (None: knots)."""
 
     def __post_init__(self) -> None:
@@ -311,7 +311,11 @@ class MutationSettings(SettingsGroup):
         if self.initial_knots is not None:
             check_positive_int(self, "initial_knots")
             if not 1 <= self.degree < self.initial_knots:
-                raise ValueError("mutation_degree must be in [1, initial_knots - 1]")
+                raise ValueError(
+                    f"mutation_degree must be in [1, initial_knots - 1] = [1, "
+                    f"{self.initial_knots - 1}], got {self.degree} (raise initial_knots, or set "
+                    "it to None for the mutation's knots)"
+                )
 
     def scheduled(self, generation: int) -> float:
         """The paper's schedule: ``max(sigma_min, sigma - decay * generation)``."""
