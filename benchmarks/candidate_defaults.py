@@ -25,7 +25,9 @@ tuning split has without touching the test split. Writes ``<results>/<name>-scre
 ``--split both`` pools the tuning and the screening instances (``<name>-both.md``).
 ``--user-tasks N`` adds the two tasks in a user's units of ``benchmarks/user_tasks.py`` (the
 3-link arm in radians, Reacher's open-loop torques), N runs each from seed 200 on, where the
-package's families may not say what a user's task does.
+package's families may not say what a user's task does. Each user run's result is kept in
+``<out>/runs/user_tasks/`` (a JSON file a run, by task, seed and settings) and reused by a later
+call of the same package code (with ``--keep``, of any), so the defaults' user runs are made once.
 
     .venv/bin/python benchmarks/candidate_defaults.py --jobs 2 --split screen --instances 6 \
         --set train_stop_tolerance=0.1
@@ -39,12 +41,14 @@ its own standard error, tells a small consistent change from noise that the unpa
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import statistics
 import sys
 import time
 from collections.abc import Sequence
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +58,7 @@ from _common import Job, command_line, machine_line, names_in, run_jobs, standar
 from protocol import FAMILIES, _describe, _job, _tag, _verdict, action_range, resolve
 
 from rcnmp_opt.running.rundir import load_run
+from rcnmp_opt.running.sweep import code_version
 
 
 def parse_settings(items: Sequence[str]) -> dict[str, Any]:
@@ -185,9 +190,42 @@ def _user_run(item: tuple[str, str, int, dict[str, Any]]) -> dict[str, Any]:
     return {"key": f"user:{task}|{kind}", "seed": seed, "best_reward": best, "seconds": seconds}
 
 
-def user_runs(relative: dict[str, Any], n: int, jobs: int) -> list[dict[str, Any]]:
+def _user_cache_file(cache: Path, item: tuple[str, str, int, dict[str, Any]]) -> Path:
+    """Where a user-task run's result is kept: by task, seed and settings (not by kind, so the
+    defaults' runs are shared by every candidate)."""
+    task, _, seed, settings = item
+    digest = hashlib.sha1(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
+    return cache / f"{task}-{digest}-seed{seed}-budget{user_tasks.BUDGET}.json"
+
+
+def _cached_user_run(
+    cache: Path | None, item: tuple[str, str, int, dict[str, Any]], keep: bool
+) -> dict[str, Any] | None:
+    """The kept result of a user-task run, or None: none kept, another run's settings (a hash
+    clash), or a run of other package code unless ``keep``."""
+    if cache is None:
+        return None
+    path = _user_cache_file(cache, item)
+    try:
+        kept = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if kept.get("settings") != json.loads(json.dumps(item[3])):
+        return None
+    if not keep and kept.get("code_version") != code_version():
+        return None
+    task, kind, seed, _ = item
+    return {"key": f"user:{task}|{kind}", "seed": seed, "best_reward": kept["best_reward"],
+            "seconds": kept["seconds"]}  # fmt: skip
+
+
+def user_runs(
+    relative: dict[str, Any], n: int, jobs: int, cache: Path | None = None, keep: bool = False
+) -> list[dict[str, Any]]:
     """The defaults and the candidate on each user task, seeds ``SCREEN[:n]``; rows as the
-    families' (no per-generation time: ``per_generation`` is NaN)."""
+    families' (no per-generation time: ``per_generation`` is NaN). ``cache``: a folder where
+    each run's result is kept and reused by a later call (``keep``: even from other package
+    code), so the defaults' user runs are made once."""
     if not 0 <= n <= len(SCREEN):
         raise SystemExit(f"--user-tasks must be between 0 and {len(SCREEN)}, got {n}")
     user_tasks.register_my_tasks()
@@ -196,17 +234,32 @@ def user_runs(relative: dict[str, Any], n: int, jobs: int) -> list[dict[str, Any
         settings = resolve(relative, user_tasks.action_range(task))
         items += [(task, kind, seed, s) for kind, s in (("default", {}), ("candidate", settings))
                   for seed in SCREEN[:n]]  # fmt: skip
-    if not items:
-        return []
-    from concurrent.futures import ProcessPoolExecutor
+    rows: list[dict[str, Any] | None] = [_cached_user_run(cache, i, keep) for i in items]
+    for row in rows:
+        if row is not None:
+            print(f"{row['key']} seed {row['seed']}: best {row['best_reward']:.4f} (reused)")
+    todo = [k for k, row in enumerate(rows) if row is None]
+    with ExitStack() as stack:
+        run_all: Any = map  # one at a time in this process, or in a pool of ``jobs``
+        if jobs > 1 and len(todo) > 1:
+            from concurrent.futures import ProcessPoolExecutor
 
-    with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
-        rows = []
-        for row in pool.map(_user_run, items):
+            run_all = stack.enter_context(ProcessPoolExecutor(max_workers=jobs)).map
+        for k, row in zip(todo, run_all(_user_run, [items[k] for k in todo]), strict=True):
             print(f"{row['key']} seed {row['seed']}: best {row['best_reward']:.4f} "
                   f"({row['seconds']:.1f} s)", flush=True)  # fmt: skip
-            rows.append({**row, "per_generation": float("nan"), "reused": False})
-    return rows
+            rows[k] = row
+            if cache is not None:  # written as each finishes: a killed call loses only the rest
+                path = _user_cache_file(cache, items[k])
+                path.parent.mkdir(parents=True, exist_ok=True)
+                kept = {"settings": items[k][3], "best_reward": row["best_reward"],
+                        "seconds": row["seconds"], "code_version": code_version()}  # fmt: skip
+                path.write_text(json.dumps(kept, indent=1))
+    return [
+        {**row, "per_generation": float("nan"), "reused": k not in todo}
+        for k, row in enumerate(rows)
+        if row is not None
+    ]
 
 
 def _seconds(rows: Sequence[dict[str, Any]]) -> str:
@@ -244,7 +297,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows = run_jobs(jobs, describe=_describe, parallel=args.jobs, keep=args.keep)
     for row, (_, job) in zip(rows, jobs, strict=True):
         row["per_generation"] = _per_generation(job.out)
-    rows += user_runs(relative, args.user_tasks, args.jobs)
+    rows += user_runs(
+        relative, args.user_tasks, args.jobs, Path(args.out) / "runs" / "user_tasks", args.keep
+    )
     wall = time.perf_counter() - start
     judged = families + [f"user:{t}" for t in USER_TASKS if args.user_tasks]
     name = args.name or "-".join(a.replace("=", "-") for a in args.set)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import json
 import math
 from pathlib import Path
 
@@ -170,6 +171,48 @@ def test_a_candidate_default_is_judged_on_the_tuning_split_only(tmp_path: Path) 
     assert cand.table_name("steps-150-both", "tune") == "steps-150-both.md"
     with pytest.raises(SystemExit, match="--user-tasks"):
         cand.user_runs(relative, -1, 1)
+
+
+def test_user_task_runs_are_kept_and_reused_only_for_the_same_settings_and_code(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cand = benchmark_script("candidate_defaults")
+    made: list[tuple[str, str, int, dict]] = []
+
+    def fake_run(item: tuple[str, str, int, dict]) -> dict:
+        made.append(item)
+        task, kind, seed, settings = item
+        best = -float(seed) - 10.0 * len(settings)
+        return {"key": f"user:{task}|{kind}", "seed": seed, "best_reward": best, "seconds": 1.0}
+
+    monkeypatch.setattr(cand, "_user_run", fake_run)
+    cache = tmp_path / "user_tasks"
+    first = cand.user_runs({"refine_fraction": 0.25}, 2, 1, cache)
+    assert len(made) == 8 and not any(r["reused"] for r in first)  # 2 tasks x 2 kinds x 2 seeds
+    assert len(list(cache.glob("*.json"))) == 8
+    # Another candidate: only its own runs are made; the defaults' come from the cache.
+    made.clear()
+    second = cand.user_runs({"refine_fraction": 0.5}, 2, 1, cache)
+    assert [i[1] for i in made] == ["candidate"] * 4
+
+    def defaults(rows: list[dict]) -> list[tuple]:
+        return [(r["key"], r["seed"], r["best_reward"]) for r in rows if "default" in r["key"]]
+
+    assert defaults(second) == defaults(first)
+    assert [r["reused"] for r in second] == ["default" in r["key"] for r in second]
+    # Other package code: made again, unless keep.
+    made.clear()
+    monkeypatch.setattr(cand, "code_version", lambda: "other")
+    assert all(r["reused"] for r in cand.user_runs({"refine_fraction": 0.5}, 2, 1, cache, True))
+    assert made == []
+    cand.user_runs({"refine_fraction": 0.5}, 2, 1, cache)
+    assert len(made) == 8
+    # A cache file of other settings under the same name (a clash) is not taken for this run.
+    item = ("arm", "default", 200, {})
+    path = cand._user_cache_file(cache, item)
+    path.write_text(json.dumps({"settings": {"x": 1}, "best_reward": 0.0, "seconds": 0.0,
+                                "code_version": "other"}))  # fmt: skip
+    assert cand._cached_user_run(cache, item, True) is None
 
 
 def test_the_original_budget_variants_only_plan_runs_the_variants_and_their_reference() -> None:
