@@ -760,3 +760,66 @@ def test_a_mutation_degree_the_first_knots_cannot_carry_names_the_fix() -> None:
         RCNMPConfig(mutation_knots=8, mutation_degree=4, initial_knots=6).get("mutation_degree")
         == 4
     )
+
+
+def test_the_path_length_rule_grows_on_selected_draws_that_agree_and_shrinks_when_they_cancel():
+    from rcnmp_opt.rcnmp.strategies import PathLength
+
+    settings = RCNMPConfig(
+        mutation_adaptation="path_length", mutation_sigma=0.1, mutation_max=10.0, mutation_min=1e-6
+    ).mutation
+    rng = np.random.default_rng(0)
+    n, knots, dim = 20, 5, 2
+    rewards = np.arange(n, dtype=float)[::-1]  # the first half is the selected half
+    agree, cancel, random = (PathLength(settings) for _ in range(3))
+    for g in range(30):
+        d = rng.standard_normal((n, knots, dim))
+        same = d.copy()
+        same[: n // 2] += 1.5  # the selected draws share a direction, generation after generation
+        agree.adapt(rewards, 0.0, same)
+        flip = d.copy()
+        flip[: n // 2] = 0.5 if g % 2 else -0.5  # what one generation selects, the next undoes
+        cancel.adapt(rewards, 0.0, flip)
+        random.adapt(rng.permutation(rewards), 0.0, d)  # selection blind to the draws
+    assert agree.sigma > 20 * 0.1
+    assert cancel.sigma < 0.5 * 0.1
+    assert 0.03 < random.sigma < 0.3  # a random walk: the step drifts little either way
+    assert agree.success_rate == pytest.approx(19 / 20)  # rewards above 0, logged
+    capped = PathLength(RCNMPConfig(mutation_adaptation="path_length").mutation)
+    for _ in range(5):
+        capped.adapt(rewards, 0.0, np.ones((n, knots, dim)))
+    assert capped.sigma == RCNMPConfig().mutation.sigma  # mutation_max None: it never grows
+    before = capped.path.copy()
+    capped.adapt(rewards, 0.0, None)  # no draws (told after a restore): nothing moves
+    np.testing.assert_array_equal(capped.path, before)
+
+
+def test_the_path_length_rule_in_the_optimizer_uses_the_knot_draws_of_its_candidates() -> None:
+    opt = _told(generations=2, mutation_adaptation="path_length", mutation_max=0.4)
+    assert opt.step_size.path is not None and opt.step_size.path.shape == (5,)  # 5 knots, d=1
+    cands = opt.ask()
+    held = dict(opt._knot_draws)
+    assert sorted(held) == [c.id for c in cands]  # every model candidate's draws kept
+    assert all(d.shape == (5, 1) for d in held.values())
+    from rcnmp_opt.rcnmp.operators import smooth_noise
+
+    with pytest.raises(ValueError, match="draws must have shape"):
+        smooth_noise(
+            np.random.default_rng(0), 2, T, 1, 1.0, n_knots=5, degree=3, draws=np.zeros((1, 5, 1))
+        )
+    sigma = opt.step_size.sigma
+    opt.tell(cands, [float(-i) for i in range(len(cands))])
+    assert opt._knot_draws == {} and opt.step_size.sigma != sigma
+    state = opt.state_dict()
+    clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **state["config"])
+    clone.load_state_dict(state)
+    np.testing.assert_array_equal(clone.step_size.path, opt.step_size.path)
+    assert clone.step_size.sigma == opt.step_size.sigma
+    # The default rule keeps no draws, and drawing them outside changes no noise: same stream.
+    assert _told().__dict__["_knot_draws"] is None
+    rng_a, rng_b = np.random.default_rng(3), np.random.default_rng(3)
+    a = smooth_noise(rng_a, 4, T, 2, 0.1, n_knots=5, degree=3)
+    b = smooth_noise(
+        rng_b, 4, T, 2, 0.1, n_knots=5, degree=3, draws=rng_b.standard_normal((4, 5, 2))
+    )
+    np.testing.assert_array_equal(a, b)

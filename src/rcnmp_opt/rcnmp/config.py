@@ -263,9 +263,9 @@ class MutationSettings(SettingsGroup):
     sigma_min: float = 0.01
     """Smallest noise (paper, bottle: 0.01)."""
     sigma_max: float | None = None
-    """Largest noise the 1/5th rule may grow to (None: sigma, so it only shrinks)."""
-    adaptation: Literal["schedule", "one_fifth"] = "one_fifth"
-    """Noise follows the paper's schedule, or Rechenberg's 1/5th success rule."""
+    """Largest noise the adapted step may grow to (None: sigma, so it only shrinks)."""
+    adaptation: Literal["schedule", "one_fifth", "path_length"] = "one_fifth"
+    """Noise follows the paper's schedule, Rechenberg's 1/5th rule, or CMA-ES's path length."""
     adaptation_rate: float = 2.0
     """Log-step of the 1/5th rule when every candidate succeeds (minus a quarter: none does)."""
     success_target: float = 0.2

@@ -68,6 +68,7 @@ def smooth_noise(
     n_knots: int = 20,
     degree: int = 5,
     shape: np.ndarray | None = None,
+    draws: np.ndarray | None = None,
 ) -> np.ndarray:
     """Smoothed Gaussian noise, shape (n, horizon, dim).
 
@@ -84,6 +85,9 @@ def smooth_noise(
             (n_knots * dim, n_knots * dim): the knots, flattened knot-major (knot ``k`` and
             dimension ``j`` at ``k * dim + j``), are ``sigma * A @ eps`` with covariance
             ``sigma**2 * A @ A.T``. Both draw the same standard normals.
+        draws: the standard normals (n, n_knots, dim) to use instead of drawing them from
+            ``rng`` (drawn as ``rng.standard_normal((n, n_knots, dim))``, they give the same
+            noise as leaving them to this function).
     """
     sigma = np.asarray(sigma, dtype=np.float64)
     if np.any(sigma < 0) or not np.all(np.isfinite(sigma)):
@@ -92,7 +96,12 @@ def smooth_noise(
         if sigma.shape != (n,):
             raise ValueError(f"sigma must be a scalar or have shape ({n},), got {sigma.shape}")
         sigma = sigma[:, None, None]
-    eps = rng.standard_normal((n, n_knots, dim))
+    if draws is None:
+        eps = rng.standard_normal((n, n_knots, dim))
+    elif np.shape(draws) != (n, n_knots, dim):
+        raise ValueError(f"draws must have shape {(n, n_knots, dim)}, got {np.shape(draws)}")
+    else:
+        eps = np.asarray(draws, dtype=np.float64)
     if shape is not None:
         size = n_knots * dim
         if np.shape(shape) != (size, size):

@@ -172,6 +172,11 @@ class RCNMPOptimizer(BaseOptimizer):
         self.reward_condition = REWARD_CONDITIONS[c.training.reward_condition]
         self.latent_sampler = LATENT_SAMPLERS[c.population.latents](c.population)
         self.step_size = STEP_SIZES[c.mutation.adaptation](c.mutation)
+        self._knot_draws: dict[int, np.ndarray] | None = (
+            {} if getattr(self.step_size, "wants_draws", False) else None
+        )
+        """Candidate id -> its mutation's standard-normal knot draws, until told (for a step
+        size that wants them; None otherwise)."""
         self.noise_shape = NOISE_SHAPES[c.mutation.shape](c.mutation)
         """How the mutation's knots are correlated (``mutation.shape``; :data:`NOISE_SHAPES`)."""
         self.refinement = REFINEMENTS[c.population.refine_search](self)
@@ -225,7 +230,13 @@ class RCNMPOptimizer(BaseOptimizer):
         if c.mutation.enabled:  # 4. mutation
             sigma = np.full(len(trajs), self.current_mutation_scale())
             sigma[n_sample:] *= c.mutation.crossover_scale
-            trajs = trajs + self.noise(len(trajs), sigma, shape=self.noise_shape.factor(self))
+            draws = None
+            if self._knot_draws is not None:  # kept for the step size (ids as ask() numbers)
+                draws = self.rng.standard_normal((len(trajs), c.mutation.knots, self.dim))
+                ids = range(self._next_id, self._next_id + n_model)
+                self._knot_draws.update(zip(ids, draws, strict=True))
+            shape = self.noise_shape.factor(self)
+            trajs = trajs + self.noise(len(trajs), sigma, shape=shape, draws=draws)
             origins = [o + "+mutation" for o in origins]
         if n_refine:  # local search around the best so far, beside the model
             first = self._next_id + len(trajs)  # ask() numbers the proposals in order
@@ -264,14 +275,17 @@ class RCNMPOptimizer(BaseOptimizer):
         sigma: float | np.ndarray,
         n_knots: int | None = None,
         shape: np.ndarray | None = None,
+        draws: np.ndarray | None = None,
     ) -> np.ndarray:
         """Smoothed noise (n, T, d) of the mutation's spline, ``sigma`` in ``units``, its knots
-        correlated by the factor ``shape`` (None: independent; :func:`smooth_noise`)."""
+        correlated by the factor ``shape`` (None: independent), from the standard normals
+        ``draws`` (n, knots, d) where given (:func:`smooth_noise`)."""
         m = self.config.mutation
         knots = m.knots if n_knots is None else n_knots
         noise = smooth_noise(
-            self.rng, n, self.horizon, self.dim, sigma, n_knots=knots, degree=m.degree, shape=shape
-        )
+            self.rng, n, self.horizon, self.dim, sigma, n_knots=knots, degree=m.degree,
+            shape=shape, draws=draws,
+        )  # fmt: skip
         return noise * self.unit
 
     def current_mutation_scale(self) -> float:
@@ -387,8 +401,9 @@ class RCNMPOptimizer(BaseOptimizer):
         )
         model = [e.reward for e in batch if e.candidate.origin != REFINE_ORIGIN]
         local = [e for e in batch if e.candidate.origin == REFINE_ORIGIN]
+        draws = self._told_draws(batch)
         if threshold is not None and model:  # 7. adapt (failed rollouts are -inf: no success)
-            self.step_size.adapt(np.array(model), float(threshold))
+            self.step_size.adapt(np.array(model), float(threshold), draws)
         if reference is not None:  # the knots' shape learns from the model's successful steps
             told = [e for e in batch if e.candidate.origin != REFINE_ORIGIN and not e.failed]
             told.sort(key=lambda e: -e.reward)
@@ -458,6 +473,24 @@ class RCNMPOptimizer(BaseOptimizer):
         self.trained_steps += done
         self.last_train_steps = done
         self.last_loss = {"loss": total.item(), "nll": nll.item(), "kl": kl.item()}
+
+    def _told_draws(self, batch: list[Evaluation]) -> np.ndarray | None:
+        """The knot draws (N, knots, d) of the batch's model candidates, in the batch's order,
+        dropped from the store; None unless the step size keeps draws and every one has them
+        (a candidate asked before a checkpoint restore has none)."""
+        if self._knot_draws is None:
+            return None
+        held = [
+            self._knot_draws.pop(e.candidate.id, None)
+            for e in batch
+            if e.candidate.origin != REFINE_ORIGIN
+        ]
+        if len(self._knot_draws) > 20 * self.config.population_size:  # never told: forget
+            for key in sorted(self._knot_draws)[: len(self._knot_draws) // 2]:
+                del self._knot_draws[key]
+        if not held or any(d is None for d in held):
+            return None
+        return np.stack([d for d in held if d is not None])
 
     # ------------------------------------------------------------------ state
     def _algo_state(self) -> dict[str, Any]:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
 
@@ -37,6 +37,7 @@ __all__ = [
     "LatentSampler",
     "Normalizer",
     "OneFifthRule",
+    "PathLength",
     "PosteriorLatents",
     "PriorLatents",
     "ScheduledStepSize",
@@ -269,9 +270,11 @@ class StepSize(Protocol):
         """The noise of the generation being proposed (in ``units``)."""
         ...
 
-    def adapt(self, rewards: np.ndarray, threshold: float) -> None:
+    def adapt(self, rewards: np.ndarray, threshold: float, draws: np.ndarray | None = None) -> None:
         """Learn from a told generation: its rewards (N,), failed ones ``-inf``, against the
-        elite's worst reward in the buffer the generation was proposed from."""
+        elite's worst reward in the buffer the generation was proposed from; ``draws``: each
+        candidate's standard-normal knot draws (N, n_knots, d), where the rule keeps them
+        (``wants_draws``) and every candidate has them, else None."""
         ...
 
     def state_dict(self) -> dict[str, Any]: ...
@@ -288,8 +291,8 @@ class ScheduledStepSize:
     def scale(self, generation: int) -> float:
         return self.settings.scheduled(generation)
 
-    def adapt(self, rewards: np.ndarray, threshold: float) -> None:
-        del rewards, threshold
+    def adapt(self, rewards: np.ndarray, threshold: float, draws: np.ndarray | None = None) -> None:
+        del rewards, threshold, draws
 
     def state_dict(self) -> dict[str, Any]:
         return {"mutation_sigma": self.settings.sigma, "success_rate": None}
@@ -315,7 +318,8 @@ class OneFifthRule:
         del generation
         return self.sigma
 
-    def adapt(self, rewards: np.ndarray, threshold: float) -> None:
+    def adapt(self, rewards: np.ndarray, threshold: float, draws: np.ndarray | None = None) -> None:
+        del draws
         s = self.settings
         self.success_rate = float(np.mean(rewards > threshold))
         q = s.success_target
@@ -332,9 +336,74 @@ class OneFifthRule:
         self.success_rate = None if rate is None else float(rate)
 
 
+class PathLength:
+    """Cumulative step-size adaptation, the path-length control of CMA-ES (Hansen, "The CMA
+    Evolution Strategy: A Tutorial", 2016, eqs. 43-44), on the mutation's knot draws.
+
+    Each told generation, the standard-normal knot draws (before the knots' shape and the step
+    size scale them) of the better half of the model's candidates, weighted by rank, move an
+    evolution path ``p``; the noise grows when successive selected draws point the same way
+    (``|p|`` longer than a random walk's) and shrinks when they cancel:
+    ``sigma *= exp((c / d) * (|p| / E|N(0, I)| - 1))``, kept in ``[sigma_min, sigma_max]``
+    (``sigma_max`` None: ``sigma``). ``c`` and ``d`` follow the tutorial's defaults for the
+    draws' dimension ``n_knots * d`` and the selection's effective size. A generation without
+    draws (its candidates told after a checkpoint restore) leaves the noise as it was."""
+
+    wants_draws: ClassVar[bool] = True
+    """The optimizer keeps each mutated candidate's knot draws for :meth:`adapt`."""
+
+    def __init__(self, settings: MutationSettings) -> None:
+        self.settings = settings
+        self.sigma = settings.sigma
+        """The current noise."""
+        self.success_rate: float | None = None
+        """Share of the last told generation that beat the elite (logged, not used)."""
+        self.path: np.ndarray | None = None
+        """The evolution path, shape (n_knots * d,)."""
+
+    def scale(self, generation: int) -> float:
+        del generation
+        return self.sigma
+
+    def adapt(self, rewards: np.ndarray, threshold: float, draws: np.ndarray | None = None) -> None:
+        self.success_rate = float(np.mean(rewards > threshold))
+        if draws is None or len(draws) < 2:
+            return
+        draws = np.asarray(draws, np.float64).reshape(len(draws), -1)
+        n = draws.shape[1]
+        mu = len(draws) // 2
+        order = np.argsort(-np.asarray(rewards, np.float64), kind="stable")[:mu]
+        w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
+        w /= w.sum()
+        mu_eff = 1.0 / float(np.sum(w**2))
+        c = (mu_eff + 2.0) / (n + mu_eff + 5.0)
+        d = 1.0 + 2.0 * max(0.0, math.sqrt((mu_eff - 1.0) / (n + 1.0)) - 1.0) + c
+        if self.path is None or self.path.shape != (n,):
+            self.path = np.zeros(n)
+        step = w @ draws[order]
+        self.path = (1.0 - c) * self.path + math.sqrt(c * (2.0 - c) * mu_eff) * step
+        chi = math.sqrt(n) * (1.0 - 1.0 / (4.0 * n) + 1.0 / (21.0 * n * n))
+        s = self.settings
+        top = s.sigma if s.sigma_max is None else s.sigma_max
+        grow = (c / d) * (float(np.linalg.norm(self.path)) / chi - 1.0)
+        self.sigma = float(np.clip(self.sigma * math.exp(grow), s.sigma_min, top))
+
+    def state_dict(self) -> dict[str, Any]:
+        path = None if self.path is None else self.path.tolist()
+        return {"mutation_sigma": self.sigma, "success_rate": self.success_rate, "path": path}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.sigma = float(state.get("mutation_sigma", self.settings.sigma))
+        rate = state.get("success_rate")
+        self.success_rate = None if rate is None else float(rate)
+        path = state.get("path")
+        self.path = None if path is None else np.asarray(path, np.float64)
+
+
 STEP_SIZES: dict[str, Callable[[MutationSettings], StepSize]] = {
     "schedule": ScheduledStepSize,
     "one_fifth": OneFifthRule,
+    "path_length": PathLength,
 }
 """``mutation.adaptation`` -> the step-size rule's class (built from the mutation settings)."""
 
