@@ -823,3 +823,34 @@ def test_the_path_length_rule_in_the_optimizer_uses_the_knot_draws_of_its_candid
         rng_b, 4, T, 2, 0.1, n_knots=5, degree=3, draws=rng_b.standard_normal((4, 5, 2))
     )
     np.testing.assert_array_equal(a, b)
+
+
+def test_the_credited_local_search_share_follows_where_the_generations_best_comes_from() -> None:
+    from rcnmp_opt.rcnmp.optimizer import REFINE_ORIGIN
+
+    opt = _told(refine_fraction=0.25, refine_share="credit")
+    assert opt.refine_share == 0.25
+    cands = opt.ask()
+    local = [c for c in cands if c.origin == REFINE_ORIGIN]
+    assert len(local) == 3  # 25 % of 12
+    # The model's candidates make the generation's best: the share shrinks by exp(-0.25).
+    opt.tell(cands, [0.0 if c.origin == REFINE_ORIGIN else 1.0 for c in cands])
+    assert opt.refine_share == pytest.approx(0.25 * np.exp(-0.25))
+    for _ in range(12):
+        cands = opt.ask()
+        assert sum(c.origin == REFINE_ORIGIN for c in cands) >= 1  # one at least, still judged
+        opt.tell(cands, [0.0 if c.origin == REFINE_ORIGIN else 1.0 for c in cands])
+    assert opt.refine_share == pytest.approx(1 / 12)  # the floor: one candidate of 12
+    # The local search makes the best: the share grows back, up to refine_fraction.
+    for _ in range(6):
+        cands = opt.ask()
+        opt.tell(cands, [2.0 if c.origin == REFINE_ORIGIN else 1.0 for c in cands])
+    assert opt.refine_share == 0.25
+    state = opt.state_dict()
+    clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **state["config"])
+    clone.load_state_dict(state)
+    assert clone.refine_share == opt.refine_share
+    fixed = _told(generations=3, refine_fraction=0.25)  # the fixed share never moves
+    assert fixed.refine_share == 0.25
+    with pytest.raises(ValueError, match="refine_share"):
+        RCNMPConfig(refine_share="greedy")

@@ -208,6 +208,8 @@ class PopulationSettings(SettingsGroup):
     """Run the local search only after this many generations without a new best (None: always)."""
     refine_start: Literal["now", "success"] = "now"
     """Run the local search from the start, or once a told rollout's info reported success."""
+    refine_share: Literal["fixed", "credit"] = "fixed"
+    """The local search's share: refine_fraction, or moved by how often it makes the best."""
 
     def __post_init__(self) -> None:
         check_choice(self, "latents", LATENT_SAMPLERS)
@@ -222,6 +224,7 @@ class PopulationSettings(SettingsGroup):
         check_choice(self, "refine_search", REFINEMENTS)
         check_int(self, "refine_patience", 0, optional=True)
         check_choice(self, "refine_start", ("now", "success"))
+        check_choice(self, "refine_share", ("fixed", "credit"))
         try:
             lo, hi = (float(x) for x in self.crossover_range)
         except (TypeError, ValueError):

@@ -23,6 +23,7 @@ network never sees the task's reward scale.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -182,6 +183,9 @@ class RCNMPOptimizer(BaseOptimizer):
         self.refinement = REFINEMENTS[c.population.refine_search](self)
         """The local search of the refinement candidates (``population.refine_fraction``,
         ``population.refine_search``; :mod:`rcnmp_opt.rcnmp.refine`)."""
+        self.refine_share = c.population.refine_fraction
+        """The local search's share of the next generation (``refine_share="credit"`` moves it
+        between one candidate and ``refine_fraction``)."""
         self.stalled = 0
         """Generations told since the buffer's best last improved (``refine_patience``)."""
         self.succeeded = False
@@ -215,7 +219,9 @@ class RCNMPOptimizer(BaseOptimizer):
             and (p.refine_patience is None or self.stalled >= p.refine_patience)
             and (p.refine_start == "now" or self.succeeded)
         )
-        n_refine = round(n * p.refine_fraction) if refine else 0
+        n_refine = round(n * self.refine_share) if refine else 0
+        if refine and p.refine_share == "credit" and p.refine_fraction > 0 and n > 1:
+            n_refine = max(1, n_refine)  # one at least, to keep judging the local search
         n_model = n - n_refine
         n_cross = (
             int(n_model * p.crossover_fraction) // 2 * 2 if p.crossover and n_model >= 2 else 0
@@ -412,6 +418,7 @@ class RCNMPOptimizer(BaseOptimizer):
                 self.noise_shape.learn(self, trajs, reference)
         if best is not None and local:
             self.refinement.learn(self, local, best)
+            self._credit_local_search(batch)
         if len(self.buffer) == 0:
             return
         t = self.config.training
@@ -474,6 +481,20 @@ class RCNMPOptimizer(BaseOptimizer):
         self.last_train_steps = done
         self.last_loss = {"loss": total.item(), "nll": nll.item(), "kl": kl.item()}
 
+    def _credit_local_search(self, batch: list[Evaluation]) -> None:
+        """``refine_share="credit"``: the share grows when the generation's best came from the
+        local search and shrinks when it came from the model, ``share *= exp(win - share)``,
+        so it holds where the local search makes the best as often as its share of the
+        candidates, between one candidate and ``refine_fraction``."""
+        p = self.config.population
+        told = [e for e in batch if not e.failed]
+        if p.refine_share != "credit" or not told:
+            return
+        win = float(max(told, key=lambda e: e.reward).candidate.origin == REFINE_ORIGIN)
+        low = 1.0 / self.config.population_size
+        share = self.refine_share * math.exp(win - self.refine_share)
+        self.refine_share = min(p.refine_fraction, max(low, share))
+
     def _told_draws(self, batch: list[Evaluation]) -> np.ndarray | None:
         """The knot draws (N, knots, d) of the batch's model candidates, in the batch's order,
         dropped from the store; None unless the step size keeps draws and every one has them
@@ -507,6 +528,7 @@ class RCNMPOptimizer(BaseOptimizer):
             **self.refinement.state_dict(),
             "stalled": self.stalled,
             "succeeded": self.succeeded,
+            "refine_share": self.refine_share,
         }
 
     def _load_algo_state(self, state: dict[str, Any]) -> None:
@@ -539,6 +561,7 @@ class RCNMPOptimizer(BaseOptimizer):
         self.refinement.load_state_dict(state)
         self.stalled = int(state.get("stalled", 0))
         self.succeeded = bool(state.get("succeeded", False))
+        self.refine_share = float(state.get("refine_share", self.config.population.refine_fraction))
 
 
 def _device(name: str) -> torch.device:
