@@ -301,11 +301,10 @@ class ScheduledStepSize:
         del state
 
 
-class OneFifthRule:
-    """Rechenberg's 1/5th success rule (RC-NMP+): a candidate succeeds when it beats the elite's
-    worst reward; ``sigma *= exp(adaptation_rate * (p - q) / (1 - q))`` with ``p`` the share that
-    succeeded and ``q`` the ``success_target`` (1/5), kept in ``[sigma_min, sigma_max]``
-    (``sigma_max`` None: ``sigma``)."""
+class _AdaptedStepSize:
+    """What the adapted step sizes share: the current noise, kept in ``[sigma_min,
+    sigma_max]`` (``sigma_max`` None: ``sigma``), and the share of the last told generation
+    that beat the elite."""
 
     def __init__(self, settings: MutationSettings) -> None:
         self.settings = settings
@@ -318,14 +317,10 @@ class OneFifthRule:
         del generation
         return self.sigma
 
-    def adapt(self, rewards: np.ndarray, threshold: float, draws: np.ndarray | None = None) -> None:
-        del draws
+    def _set(self, sigma: float) -> None:
         s = self.settings
-        self.success_rate = float(np.mean(rewards > threshold))
-        q = s.success_target
-        step = s.adaptation_rate * (self.success_rate - q) / (1 - q)
         top = s.sigma if s.sigma_max is None else s.sigma_max
-        self.sigma = float(np.clip(self.sigma * np.exp(step), s.sigma_min, top))
+        self.sigma = float(np.clip(sigma, s.sigma_min, top))
 
     def state_dict(self) -> dict[str, Any]:
         return {"mutation_sigma": self.sigma, "success_rate": self.success_rate}
@@ -336,7 +331,21 @@ class OneFifthRule:
         self.success_rate = None if rate is None else float(rate)
 
 
-class PathLength:
+class OneFifthRule(_AdaptedStepSize):
+    """Rechenberg's 1/5th success rule (RC-NMP+): a candidate succeeds when it beats the elite's
+    worst reward; ``sigma *= exp(adaptation_rate * (p - q) / (1 - q))`` with ``p`` the share that
+    succeeded and ``q`` the ``success_target`` (1/5), kept in ``[sigma_min, sigma_max]``
+    (``sigma_max`` None: ``sigma``)."""
+
+    def adapt(self, rewards: np.ndarray, threshold: float, draws: np.ndarray | None = None) -> None:
+        del draws
+        s = self.settings
+        self.success_rate = float(np.mean(rewards > threshold))
+        q = s.success_target
+        self._set(self.sigma * np.exp(s.adaptation_rate * (self.success_rate - q) / (1 - q)))
+
+
+class PathLength(_AdaptedStepSize):
     """Cumulative step-size adaptation, the path-length control of CMA-ES (Hansen, "The CMA
     Evolution Strategy: A Tutorial", 2016, eqs. 43-44), on the mutation's knot draws.
 
@@ -347,23 +356,16 @@ class PathLength:
     ``sigma *= exp((c / d) * (|p| / E|N(0, I)| - 1))``, kept in ``[sigma_min, sigma_max]``
     (``sigma_max`` None: ``sigma``). ``c`` and ``d`` follow the tutorial's defaults for the
     draws' dimension ``n_knots * d`` and the selection's effective size. A generation without
-    draws (its candidates told after a checkpoint restore) leaves the noise as it was."""
+    draws (its candidates told after a checkpoint restore) leaves the noise as it was; the
+    success share is logged, not used."""
 
     wants_draws: ClassVar[bool] = True
     """The optimizer keeps each mutated candidate's knot draws for :meth:`adapt`."""
 
     def __init__(self, settings: MutationSettings) -> None:
-        self.settings = settings
-        self.sigma = settings.sigma
-        """The current noise."""
-        self.success_rate: float | None = None
-        """Share of the last told generation that beat the elite (logged, not used)."""
+        super().__init__(settings)
         self.path: np.ndarray | None = None
         """The evolution path, shape (n_knots * d,)."""
-
-    def scale(self, generation: int) -> float:
-        del generation
-        return self.sigma
 
     def adapt(self, rewards: np.ndarray, threshold: float, draws: np.ndarray | None = None) -> None:
         self.success_rate = float(np.mean(rewards > threshold))
@@ -373,8 +375,7 @@ class PathLength:
         n = draws.shape[1]
         mu = len(draws) // 2
         order = np.argsort(-np.asarray(rewards, np.float64), kind="stable")[:mu]
-        w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
-        w /= w.sum()
+        w = _rank_weights(mu)
         mu_eff = 1.0 / float(np.sum(w**2))
         c = (mu_eff + 2.0) / (n + mu_eff + 5.0)
         d = 1.0 + 2.0 * max(0.0, math.sqrt((mu_eff - 1.0) / (n + 1.0)) - 1.0) + c
@@ -383,19 +384,15 @@ class PathLength:
         step = w @ draws[order]
         self.path = (1.0 - c) * self.path + math.sqrt(c * (2.0 - c) * mu_eff) * step
         chi = math.sqrt(n) * (1.0 - 1.0 / (4.0 * n) + 1.0 / (21.0 * n * n))
-        s = self.settings
-        top = s.sigma if s.sigma_max is None else s.sigma_max
         grow = (c / d) * (float(np.linalg.norm(self.path)) / chi - 1.0)
-        self.sigma = float(np.clip(self.sigma * math.exp(grow), s.sigma_min, top))
+        self._set(self.sigma * math.exp(grow))
 
     def state_dict(self) -> dict[str, Any]:
         path = None if self.path is None else self.path.tolist()
-        return {"mutation_sigma": self.sigma, "success_rate": self.success_rate, "path": path}
+        return {**super().state_dict(), "path": path}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.sigma = float(state.get("mutation_sigma", self.settings.sigma))
-        rate = state.get("success_rate")
-        self.success_rate = None if rate is None else float(rate)
+        super().load_state_dict(state)
         path = state.get("path")
         self.path = None if path is None else np.asarray(path, np.float64)
 
