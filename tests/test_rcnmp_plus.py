@@ -17,6 +17,7 @@ from rcnmp_opt.rcnmp.replay import ReplayBuffer
 TINY = dict(encoder_layers=(32, 16), decoder_layers=(32,), latent_dim=4)
 T = 30
 HALF_RATE = dict(mutation_adaptation_rate=0.5)  # the 1/5th rule's log-steps of these tests
+FROM_START = dict(refine_start="now", refine_share="fixed")  # a local search of a fixed share
 
 
 def _told(seed: int = 0, generations: int = 1, **cfg) -> RCNMPOptimizer:
@@ -334,7 +335,9 @@ def test_one_fifth_rule_narrows_after_failures_and_widens_after_successes() -> N
 
 
 def test_refinement_candidates_mutate_the_best_with_their_own_step_size() -> None:
-    opt = _told(refine_fraction=0.25, mutation_sigma=0.1, mutation_min=0.001, **HALF_RATE)
+    opt = _told(
+        refine_fraction=0.25, mutation_sigma=0.1, mutation_min=0.001, **HALF_RATE, **FROM_START
+    )
     best = opt.buffer.trajectories[opt.buffer.best_index()].copy()
     cands = opt.ask()
     local = [c for c in cands if c.origin == "best+mutation"]
@@ -354,15 +357,15 @@ def test_refinement_candidates_mutate_the_best_with_their_own_step_size() -> Non
     clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **opt.state_dict()["config"])
     clone.load_state_dict(opt.state_dict())
     assert clone.refinement.step.sigma == opt.refinement.step.sigma
-    # Off by default, and no refinement without mutation.
+    # By default none before a rollout reports success, and no refinement without mutation.
     assert all(c.origin != "best+mutation" for c in _told().ask())
-    assert all(
-        c.origin != "best+mutation" for c in _told(refine_fraction=0.5, mutation=False).ask()
-    )
+    assert all(c.origin != "best+mutation" for c in _told(refine_fraction=0.0, **FROM_START).ask())
+    unmutated = _told(refine_fraction=0.5, mutation=False, **FROM_START)
+    assert all(c.origin != "best+mutation" for c in unmutated.ask())
 
 
 def test_a_refinement_patience_waits_for_generations_without_a_new_best() -> None:
-    opt = _told(refine_fraction=0.25, refine_patience=2)
+    opt = _told(refine_fraction=0.25, refine_patience=2, **FROM_START)
 
     def local(cands: list) -> int:
         return sum(c.origin == "best+mutation" for c in cands)
@@ -381,7 +384,7 @@ def test_a_refinement_patience_waits_for_generations_without_a_new_best() -> Non
 
 
 def test_a_refinement_started_by_success_waits_for_a_rollout_that_reports_one() -> None:
-    opt = _told(refine_fraction=0.25, refine_start="success")
+    opt = _told(refine_fraction=0.25, refine_start="success", refine_share="fixed")
     cands = opt.ask()
     assert not opt.succeeded and all(c.origin != "best+mutation" for c in cands)
     infos = [{"success": False} for _ in cands]
@@ -400,7 +403,7 @@ def test_cma_refinement_searches_offsets_around_the_best_and_restarts_at_the_mod
     from rcnmp_opt.core.basis import RBFBasis
     from rcnmp_opt.rcnmp.refine import CMA_BASIS
 
-    opt = _told(refine_fraction=0.5, refine_search="cma", mutation_sigma=0.1)
+    opt = _told(refine_fraction=0.5, refine_search="cma", mutation_sigma=0.1, **FROM_START)
     best = opt.buffer.trajectories[opt.buffer.best_index()].copy()
     cands = opt.ask()
     local = [c for c in cands if c.origin == "best+mutation"]
@@ -444,7 +447,7 @@ def test_cma_refinement_works_in_units_so_a_rescaled_task_gets_the_same_steps() 
         opt = RCNMPOptimizer(
             np.zeros((T, 2)), seed=1, bounds=(-3 * scale, 3 * scale), units="action_range",
             population_size=8, train_steps=5, train_steps_first=5, refine_fraction=0.5,
-            refine_search="cma", **TINY,
+            refine_search="cma", **FROM_START, **TINY,
         )  # fmt: skip
         for _ in range(3):
             cands = opt.ask()
@@ -828,7 +831,7 @@ def test_the_path_length_rule_in_the_optimizer_uses_the_knot_draws_of_its_candid
 def test_the_credited_local_search_share_follows_where_the_generations_best_comes_from() -> None:
     from rcnmp_opt.rcnmp.optimizer import REFINE_ORIGIN
 
-    opt = _told(refine_fraction=0.25, refine_share="credit")
+    opt = _told(refine_fraction=0.25, refine_share="credit", refine_start="now")
     assert opt.refine_share == 0.25
     cands = opt.ask()
     local = [c for c in cands if c.origin == REFINE_ORIGIN]

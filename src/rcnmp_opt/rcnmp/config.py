@@ -200,15 +200,16 @@ class PopulationSettings(SettingsGroup):
     """Share of the population made by crossover, rounded down to an even count (paper: 0.5)."""
     crossover_range: tuple[float, float] = (0.05, 0.75)
     """Cut time drawn uniformly in this range of normalized time (paper: [10, 150) of 200)."""
-    refine_fraction: float = 0.0
-    """Share that is a local search around the best so far, beside the model (RC-NMP+ option)."""
+    refine_fraction: float = 0.25
+    """Share that is a local search around the best so far, beside the model (its largest share
+    under ``refine_share="credit"``; 0: none)."""
     refine_search: Literal["one_fifth", "cma"] = "one_fifth"
     """The local search: the best plus its own 1/5th-rule noise, or CMA-ES on RBF offsets."""
     refine_patience: int | None = None
     """Run the local search only after this many generations without a new best (None: always)."""
-    refine_start: Literal["now", "success"] = "now"
+    refine_start: Literal["now", "success"] = "success"
     """Run the local search from the start, or once a told rollout's info reported success."""
-    refine_share: Literal["fixed", "credit"] = "fixed"
+    refine_share: Literal["fixed", "credit"] = "credit"
     """The local search's share: refine_fraction, or moved by how often it makes the best."""
 
     def __post_init__(self) -> None:
@@ -473,6 +474,9 @@ _PAPER: dict[str, Any] = dict(
     replay_keep_best=1,
     replay_keep_random=2,
     replay_keep_elite=0,
+    refine_fraction=0.0,  # no local search beside the model, as RC-NMP+ before it had one
+    refine_start="now",
+    refine_share="fixed",
 )
 """The published method's settings that RC-NMP+ changes (paper, bottle column)."""
 
@@ -514,6 +518,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "train_stop_tolerance": None,
         "mutation_adaptation_rate": 1.0,  # the log-step these settings were judged with
         "mutation_shape": "isotropic",  # the noise these settings were judged with
+        "refine_fraction": 0.0,  # no local search: these settings were judged without one
+        "refine_start": "now",
+        "refine_share": "fixed",
     },
     "via_points_paper": {**_PAPER, **_VIA_POINTS},
 }
@@ -555,5 +562,8 @@ RCNMPConfig.before_added = {  # settings added off, then made the default
     "train_stop_tolerance": None,
     "elite_latent_adaptation": "fixed",
     "mutation_shape": "isotropic",
+    "refine_fraction": 0.0,
+    "refine_start": "now",
+    "refine_share": "fixed",
 }
 RCNMPConfig.family_presets = {"via_points": "via_points"}
