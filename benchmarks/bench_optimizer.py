@@ -1,7 +1,9 @@
 """Time one RC-NMP generation (``ask`` + ``tell``, training included) with the bottle defaults.
 
 T = 200, d = 2, 40 candidates per generation (``--population``; the defaults use 20); rewards
-come from the planar bottle task so that the replay buffer holds what a real run holds. Prints
+come from the planar bottle task, told with each rollout's ``success`` as the runner tells it,
+so that the replay buffer holds what a real run holds (and the local search beside the model
+starts at the first success, as in a run). Prints
 the median and spread of the generation time, the training steps per second and the final
 training loss (the model must still fit).
 
@@ -51,9 +53,10 @@ def _generation(opt: RCNMPOptimizer, env: gym.Env, guards: tuple[int | None, flo
     start = time.perf_counter()
     cands = opt.ask()
     ask_done = time.perf_counter()
-    rewards, _ = env.unwrapped.score(np.stack([x.trajectory for x in cands]))
+    rewards, info = env.unwrapped.score(np.stack([x.trajectory for x in cands]))
     score_done = time.perf_counter()
-    opt.tell(cands, rewards.tolist())
+    infos = [{"success": bool(s)} for s in info["success"]]  # what the runner tells, per rollout
+    opt.tell(cands, rewards.tolist(), infos)
     return (ask_done - start) + (time.perf_counter() - score_done)
 
 
@@ -89,7 +92,7 @@ def main() -> None:
     ref = RCNMPOptimizer.from_env(env, seed=args.seed, **size) if compared else None
     ref_name = "defaults" if args.reference == "defaults" else "with subnormals"
     c = opt.config
-    times, ref_times, fits, steps = [], [], [], []
+    times, ref_times, fits, steps, ref_steps = [], [], [], [], []
     for _ in range(args.generations):
         t = _generation(opt, env, guards)
         if ref is not None:
@@ -99,6 +102,7 @@ def main() -> None:
             steps.append(opt.last_train_steps)
             if ref is not None:
                 ref_times.append(t_ref)
+                ref_steps.append(ref.last_train_steps)
         fits.append(dict(opt.last_loss))
     med = statistics.median(times)
     print(
@@ -133,6 +137,8 @@ def main() -> None:
     if ref is not None:
         r = ref.last_loss
         print(f"final training loss, {ref_name}: {r['loss']:.3f} (NLL per point {r['nll']:.3f})")
+        print(f"training steps per generation, {ref_name}: mean {statistics.mean(ref_steps):.0f}")
+    print(f"first success told: {'yes' if opt.succeeded else 'no'}")
     print(f"target 0.3 s (1.0 s before): {'met' if med <= 0.3 else 'MISSED'}")
 
 

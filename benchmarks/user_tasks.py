@@ -40,12 +40,15 @@ RANGE = {  # noise in fractions of the action range
     "mutation_min": 0.005,
     "normalize_floor": 0.005,
 }
-SIX_KNOTS = {"initial_knots": 6}  # the defaults before the smoother first population
+NO_LOCAL = {"refine_fraction": 0.0}  # the defaults before the credited local search (12/2026)
+SIX_KNOTS = {**NO_LOCAL, "initial_knots": 6}  # the defaults before the smoother first population
+FIXED_LOCAL = {"refine_fraction": 0.25, "refine_start": "now", "refine_share": "fixed"}
 ISOTROPIC = {**SIX_KNOTS, "mutation_shape": "isotropic"}  # before the elite-scaled knots
 EIGHT_KNOTS = {**ISOTROPIC, "mutation_knots": 8, "mutation_adaptation_rate": 1.0}  # before 5, 2
 SLOW = {**EIGHT_KNOTS, "mutation_adaptation_rate": 0.5, "elite_latent_adaptation": "fixed"}
 VARIANTS: dict[str, dict[str, Any]] = {
     "rcnmp": {},
+    "rcnmp-no-local": NO_LOCAL,  # the defaults before the credited local search (12/2026)
     "rcnmp-six-knots": SIX_KNOTS,  # the defaults before 4 first knots (12/2026)
     "rcnmp-isotropic": ISOTROPIC,  # the defaults before the elite-scaled knots (12/2026)
     "rcnmp-eight-knots": EIGHT_KNOTS,  # the defaults before 5 knots and log-step 2 (12/2026)
@@ -53,10 +56,10 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "rcnmp-previous": {**SLOW, "population_size": 40, "train_stop_tolerance": None},  # before
     "rcnmp-grow": {"mutation_max": 0.4},
     "rcnmp-range": RANGE,
-    "rcnmp-refine": {"refine_fraction": 0.25},
-    "rcnmp-range-refine": {**RANGE, "refine_fraction": 0.25},
-    "rcnmp-cma": {"refine_fraction": 0.25, "refine_search": "cma"},
-    "rcnmp-range-cma": {**RANGE, "refine_fraction": 0.25, "refine_search": "cma"},
+    "rcnmp-refine": FIXED_LOCAL,  # a fixed local share from the start
+    "rcnmp-range-refine": {**RANGE, **FIXED_LOCAL},
+    "rcnmp-cma": {**FIXED_LOCAL, "refine_search": "cma"},
+    "rcnmp-range-cma": {**RANGE, **FIXED_LOCAL, "refine_search": "cma"},
     "rcnmp-shape-elite": {"mutation_shape": "elite"},
     "rcnmp-shape-learned": {"mutation_shape": "learned", "mutation_shape_weight": 0.2},
 }

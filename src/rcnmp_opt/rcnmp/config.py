@@ -201,8 +201,7 @@ class PopulationSettings(SettingsGroup):
     crossover_range: tuple[float, float] = (0.05, 0.75)
     """Cut time drawn uniformly in this range of normalized time (paper: [10, 150) of 200)."""
     refine_fraction: float = 0.25
-    """Share that is a local search around the best so far, beside the model (its largest share
-    under ``refine_share="credit"``; 0: none)."""
+    """Share of a local search around the best beside the model (cap when credited; 0: none)."""
     refine_search: Literal["one_fifth", "cma"] = "one_fifth"
     """The local search: the best plus its own 1/5th-rule noise, or CMA-ES on RBF offsets."""
     refine_patience: int | None = None
