@@ -660,6 +660,22 @@ def test_training_stops_early_once_the_window_loss_stops_falling() -> None:
         RCNMPConfig(train_stop_tolerance=-0.1)
 
 
+def test_an_absolute_stop_tolerance_ignores_the_losss_offset_a_relative_one_does_not() -> None:
+    from rcnmp_opt.rcnmp.optimizer import window_stalled
+
+    # Two windows 0.05 apart: at a loss of 2 that is 2.5 % (stalled at 5 %), near 0 it is 50 %.
+    for offset in (0.0, -1.9, -4.0):
+        assert window_stalled(2.0 + offset, 1.95 + offset, 0.1, "absolute")
+        assert not window_stalled(2.0 + offset, 1.8 + offset, 0.1, "absolute")
+    assert window_stalled(2.0, 1.95, 0.05, "relative")
+    assert not window_stalled(0.1, 0.05, 0.05, "relative")  # the same fall, 1.9 nats lower
+    base = dict(train_steps_first=30, train_steps=200, generations=3)
+    eager = _told(train_stop_tolerance=1e9, train_stop_measure="absolute", **base)
+    assert eager.last_train_steps == 2 * RCNMPConfig().training.stop_window
+    with pytest.raises(ValueError, match="train_stop_measure"):
+        RCNMPConfig(train_stop_measure="share")
+
+
 def test_the_one_fifth_rule_grows_past_sigma_up_to_mutation_max() -> None:
     opt = _told(mutation_sigma=0.1, mutation_min=0.001, mutation_max=0.4, **HALF_RATE)
     for level, expected in enumerate((0.1 * np.exp(0.5), 0.1 * np.exp(1.0), 0.4), start=1):

@@ -108,6 +108,7 @@ class TrainingSettings(SettingsGroup):
         "late_generation": "train_late_generation",
         "stop_tolerance": "train_stop_tolerance",
         "stop_window": "train_stop_window",
+        "stop_measure": "train_stop_measure",
         "elite_share": "train_elite_share",
         "normalization": "normalize_trajectories",
         "normalization_floor": "normalize_floor",
@@ -135,6 +136,8 @@ class TrainingSettings(SettingsGroup):
     """Stop a warm-started training once its loss falls by less than this share (None: never)."""
     stop_window: int = 20
     """Steps per window of the early stop: mean losses of two windows in a row are compared."""
+    stop_measure: Literal["relative", "absolute"] = "relative"
+    """stop_tolerance as a share of the last window's mean loss, or in loss units (nats a point)."""
     reward_condition: Literal["value", "rank"] = "rank"
     """The network's reward input: the reward mapped onto [0, 1] ("value", paper) or its rank."""
     elite_share: float = 0.5
@@ -155,6 +158,7 @@ class TrainingSettings(SettingsGroup):
         check_int(self, "late_generation", 1)
         check_number(self, "stop_tolerance", optional=True)
         check_positive_int(self, "stop_window")
+        check_choice(self, "stop_measure", ("relative", "absolute"))
         check_choice(self, "reward_condition", REWARD_CONDITIONS)
         check_fraction(self, "elite_share")
         check_choice(self, "normalization", NORMALIZATIONS)

@@ -90,6 +90,14 @@ def flush_tiny_moments(adam: torch.optim.Optimizer, below: float = TINY_MOMENT) 
     return flushed
 
 
+def window_stalled(previous: float, mean: float, tolerance: float, measure: str) -> bool:
+    """Whether a training window's mean loss ``mean`` fell by less than ``tolerance`` below
+    the window before's, ``previous``: a share of ``|previous|`` (``"relative"``) or in loss
+    units (``"absolute"``, unchanged when every loss moves by the same constant)."""
+    scale = abs(previous) if measure == "relative" else 1.0
+    return previous - mean < tolerance * scale
+
+
 class RCNMPOptimizer(BaseOptimizer):
     """Reward-Conditioned Neural Movement Primitives as an ask/tell optimizer (maximizes reward).
 
@@ -442,7 +450,9 @@ class RCNMPOptimizer(BaseOptimizer):
     def _train(self, steps: int, tolerance: float | None = None) -> None:
         """``steps`` Adam steps on the buffer; with a ``tolerance``, stop early once the mean
         loss of a window of ``training.stop_window`` steps is not below the previous window's by
-        at least that share of it (windows, since one mini-batch's loss is noisy)."""
+        at least that share of it (``training.stop_measure="relative"``) or that much loss
+        (``"absolute"``, nats a point: a Gaussian NLL's offset depends on the data's scale, its
+        differences do not); windows, since one mini-batch's loss is noisy."""
         t = self.config.training
         trajs_np = self.buffer.trajectories
         if self.normalizer.active:
@@ -473,7 +483,9 @@ class RCNMPOptimizer(BaseOptimizer):
             window = window + total.detach()
             if done % t.stop_window == 0:
                 mean = window.item() / t.stop_window
-                if previous is not None and previous - mean < tolerance * abs(previous):
+                if previous is not None and window_stalled(
+                    previous, mean, tolerance, t.stop_measure
+                ):
                     break
                 previous, window = mean, torch.zeros(())
         self.model.eval()
