@@ -869,7 +869,7 @@ def test_the_credited_local_search_share_follows_where_the_generations_best_come
     clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **state["config"])
     clone.load_state_dict(state)
     assert clone.refine_share == opt.refine_share
-    fixed = _told(generations=3, refine_fraction=0.25)  # the fixed share never moves
+    fixed = _told(generations=3, refine_fraction=0.25, **FROM_START)  # the fixed share never moves
     assert fixed.refine_share == 0.25
     with pytest.raises(ValueError, match="refine_share"):
         RCNMPConfig(refine_share="greedy")

@@ -448,6 +448,12 @@ _GROUPS = {
 }
 
 
+_NO_LOCAL_SEARCH: dict[str, Any] = dict(
+    refine_fraction=0.0, refine_start="now", refine_share="fixed"
+)
+"""No local search beside the model: RC-NMP+ before it had one (the paper's and the via-point
+settings, judged without one)."""
+
 _PAPER: dict[str, Any] = dict(
     population_size=40,
     train_stop_tolerance=None,
@@ -477,9 +483,7 @@ _PAPER: dict[str, Any] = dict(
     replay_keep_best=1,
     replay_keep_random=2,
     replay_keep_elite=0,
-    refine_fraction=0.0,  # no local search beside the model, as RC-NMP+ before it had one
-    refine_start="now",
-    refine_share="fixed",
+    **_NO_LOCAL_SEARCH,
 )
 """The published method's settings that RC-NMP+ changes (paper, bottle column)."""
 
@@ -521,9 +525,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "train_stop_tolerance": None,
         "mutation_adaptation_rate": 1.0,  # the log-step these settings were judged with
         "mutation_shape": "isotropic",  # the noise these settings were judged with
-        "refine_fraction": 0.0,  # no local search: these settings were judged without one
-        "refine_start": "now",
-        "refine_share": "fixed",
+        **_NO_LOCAL_SEARCH,
     },
     "via_points_paper": {**_PAPER, **_VIA_POINTS},
 }
@@ -565,8 +567,6 @@ RCNMPConfig.before_added = {  # settings added off, then made the default
     "train_stop_tolerance": None,
     "elite_latent_adaptation": "fixed",
     "mutation_shape": "isotropic",
-    "refine_fraction": 0.0,
-    "refine_start": "now",
-    "refine_share": "fixed",
+    **_NO_LOCAL_SEARCH,
 }
 RCNMPConfig.family_presets = {"via_points": "via_points"}
