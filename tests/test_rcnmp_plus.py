@@ -4,6 +4,7 @@ conditional-fidelity diagnostic. Tiny networks, fixed seeds."""
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import numpy as np
 import pytest
@@ -109,6 +110,7 @@ def test_new_fields_are_validated() -> None:
         dict(time_features=1),
         dict(mutation_adaptation="cma"),
         dict(initial_knots=2),
+        dict(initial_noise_spread=0.5),
         dict(replay_keep_elite=-1),
         dict(elite_latent_scale=-0.1),
         dict(refine_fraction=1.5),
@@ -491,6 +493,33 @@ def test_smooth_initial_exploration_uses_its_own_knots() -> None:
         return float(np.mean(np.diff(x, n=2, axis=1) ** 2) / np.mean(x**2))
 
     assert roughness(smooth) < 0.2 * roughness(rough)
+
+
+def test_initial_noise_spread_gives_each_variant_its_own_scale() -> None:
+    def first_population(**settings: object) -> tuple[np.ndarray, np.ndarray]:
+        """The noise scales the first population's variants were drawn at, and how far each
+        variant moved from the initial trajectory (its mean absolute deviation)."""
+        opt = RCNMPOptimizer(np.zeros((100, 2)), seed=0, population_size=41, **settings)
+        seen: list[np.ndarray] = []
+        noise = opt.noise
+
+        def spy(n: int, sigma: Any, *args: Any, **kwargs: Any) -> np.ndarray:
+            seen.append(np.broadcast_to(sigma, (n,)))
+            return noise(n, sigma, *args, **kwargs)
+
+        opt.noise = spy  # type: ignore[method-assign]
+        cands = opt.ask()
+        assert [c.origin for c in cands] == ["init"] + ["init+mutation"] * 40
+        (sigma,) = seen
+        return sigma, np.array([np.abs(c.trajectory).mean() for c in cands[1:]])
+
+    sigma, _ = first_population(initial_noise=0.2)
+    np.testing.assert_allclose(sigma, 0.2)  # one scale: as before
+    sigma, moves = first_population(initial_noise=0.2, initial_noise_spread=4.0)
+    np.testing.assert_allclose(np.sort(sigma), 0.2 * 4.0 ** np.linspace(-1, 1, 40))
+    assert not np.all(np.diff(sigma) > 0)  # in random order, not smallest first
+    # the scales reach the candidates: a variant moves in proportion to its scale
+    assert np.corrcoef(np.log(sigma), np.log(moves))[0, 1] > 0.8
 
 
 def test_new_state_round_trips_exactly() -> None:

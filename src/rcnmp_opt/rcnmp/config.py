@@ -259,6 +259,7 @@ class MutationSettings(SettingsGroup):
         "degree": "mutation_degree",
         "crossover_scale": "crossover_mutation",
         "initial_sigma": "initial_noise",
+        "initial_spread": "initial_noise_spread",
     }
 
     enabled: bool = True
@@ -291,6 +292,8 @@ class MutationSettings(SettingsGroup):
     """Noise of the first population's variants of the initial trajectory (None: sigma)."""
     initial_knots: int | None = 4
     """Noise knots of the first population (None: knots)."""
+    initial_spread: float = 1.0
+    """First population's noise from initial_sigma / this to initial_sigma * this (1: one scale)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
@@ -298,6 +301,10 @@ class MutationSettings(SettingsGroup):
         for name in ("sigma", "decay", "sigma_min", "adaptation_rate", "crossover_scale"):
             check_number(self, name)
         check_number(self, "initial_sigma", optional=True)
+        if not (isinstance(self.initial_spread, (int, float)) and self.initial_spread >= 1):
+            raise ValueError(
+                f"initial_noise_spread must be a number >= 1, got {self.initial_spread!r}"
+            )
         check_number(self, "sigma_max", optional=True)
         if self.sigma_max is not None and self.sigma_max < self.sigma:
             raise ValueError(

@@ -261,14 +261,18 @@ class RCNMPOptimizer(BaseOptimizer):
 
     def _initial_population(self, n: int) -> list[Proposal]:
         """The initial trajectories, then noisy variants of them (smoother and wider than later
-        mutations under the RC-NMP+ settings)."""
+        mutations under the RC-NMP+ settings; with ``initial_noise_spread``, each variant at its
+        own scale)."""
         init = self.initial_trajectories
         m = self.config.mutation
         k = min(n, len(init))
-        sigma = m.scheduled(0) if m.initial_sigma is None else m.initial_sigma
+        sigma: float | np.ndarray = m.scheduled(0) if m.initial_sigma is None else m.initial_sigma
         props = [Proposal(init[i], "init") for i in range(k)]
         if n > k:
             base = init[np.arange(n - k) % len(init)]
+            if m.initial_spread > 1:  # scales log-evenly over the spread, in random order
+                ladder = m.initial_spread ** np.linspace(-1.0, 1.0, n - k)
+                sigma = sigma * self.rng.permutation(ladder)
             noisy = base + self.noise(n - k, sigma, m.initial_knots)
             props += [Proposal(t, "init+mutation") for t in noisy]
         return props
