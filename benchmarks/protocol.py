@@ -342,7 +342,11 @@ def table(family: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def markdown(
-    tables: dict[str, list[dict[str, Any]]], command: str, wall: float, run_time: float
+    tables: dict[str, list[dict[str, Any]]],
+    command: str,
+    wall: float,
+    run_time: float,
+    results: Mapping[str, Sequence[Mapping[str, Any]]] | None = None,
 ) -> str:
     lines = [
         "# The benchmark protocol: test split, defaults and tuned settings",
@@ -372,7 +376,10 @@ def markdown(
         "",
         "## RC-NMP+ with its defaults against CMA-ES",
         "",
-        *promise(tables),
+        "Paired: RC-NMP+'s best reward minus CMA-ES's, instance by instance (mean ± s.e.), and "
+        "the instances RC-NMP+ won; the verdicts are the unpaired ones above.",
+        "",
+        *promise(tables, results),
     ]
     for family, rows in tables.items():
         f = FAMILIES[family]
@@ -433,13 +440,43 @@ def headline(tables: Mapping[str, list[dict[str, Any]]], kind: str) -> list[str]
     return lines
 
 
-def promise(tables: Mapping[str, list[dict[str, Any]]]) -> list[str]:
-    """RC-NMP+ with its defaults against CMA-ES tuned and with its defaults, per family."""
-    lines = [
+def paired(rows: Sequence[Mapping[str, Any]], key: str, other: str) -> dict[str, Any] | None:
+    """The runs of ``key`` against those of ``other`` on the same test instances (seeds): the
+    mean difference of their best rewards instance by instance, its standard error, the
+    instances ``key`` won and their count; None without a shared instance."""
+    a = {r["seed"]: r["best_reward"] for r in rows if r["key"] == key}
+    b = {r["seed"]: r["best_reward"] for r in rows if r["key"] == other}
+    diff = [a[seed] - b[seed] for seed in a if seed in b]
+    if not diff:
+        return None
+    return {"mean": float(np.mean(diff)), "se": standard_error(diff),
+            "won": sum(d > 0 for d in diff), "n": len(diff)}  # fmt: skip
+
+
+def _paired_cell(p: Mapping[str, Any] | None) -> str:
+    if p is None:
+        return "—"
+    se = "" if math.isnan(p["se"]) else f" ± {p['se']:.2g}"
+    return f"{p['mean']:+.3g}{se}, {p['won']}/{p['n']} won"
+
+
+def promise(
+    tables: Mapping[str, list[dict[str, Any]]],
+    results: Mapping[str, Sequence[Mapping[str, Any]]] | None = None,
+) -> list[str]:
+    """RC-NMP+ with its defaults against CMA-ES tuned and with its defaults, per family; with
+    the per-instance ``results``, also the paired differences (:func:`paired`), which tell a
+    consistent difference from the spread between instances that the verdicts' standard errors
+    include (the verdicts stay unpaired, as the protocol defines them)."""
+    head = (
         "| family | successes (RC-NMP+ / CMA-ES tuned) | median first success | best reward: vs "
-        "CMA-ES tuned | vs CMA-ES defaults | RC-NMP+ s per run, optimizer share, per generation |",
-        "|---|---|---|---|---|---|",
-    ]
+        "CMA-ES tuned | vs CMA-ES defaults | RC-NMP+ s per run, optimizer share, per generation |"
+    )
+    rule = "|---|---|---|---|---|---|"
+    if results is not None:
+        head += " paired, RC-NMP+ - CMA-ES tuned | paired, RC-NMP+ - CMA-ES defaults |"
+        rule += "---|---|"
+    lines = [head, rule]
     for family, rows in tables.items():
         by = {(t["method"], t["settings"]): t for t in rows}
         r, c, d = (
@@ -457,6 +494,12 @@ def promise(tables: Mapping[str, list[dict[str, Any]]]) -> list[str]:
             f"| {r['seconds_per_run']:.1f} s, {r['optimizer_share']:.0%}, "
             f"{r['optimizer_s_per_generation']:.2f} s |"
         )
+        if results is not None:
+            runs = results.get(family, [])
+            lines[-1] += "".join(
+                f" {_paired_cell(paired(runs, 'rcnmp|default', other))} |"
+                for other in ("cmaes|tuned", "cmaes|default")
+            )
     return lines
 
 
@@ -514,7 +557,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     write_csv([row for rows in tables.values() for row in rows], out / "summary.csv")
     runs = {r["out"]: r["seconds"] for rows in results.values() for r in rows}  # each run once
-    text = markdown(tables, command, wall, sum(runs.values()))
+    text = markdown(tables, command, wall, sum(runs.values()), results)
     (out / "summary.md").write_text(text)
     for name, rows in results.items():
         plot(name, rows, out / f"{name}.png")

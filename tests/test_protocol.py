@@ -107,6 +107,34 @@ def test_headline_marks_the_best_and_calls_differences_within_the_noise_level(pr
     )
 
 
+def test_the_promise_pairs_the_runs_instance_by_instance(protocol) -> None:  # type: ignore[no-untyped-def]
+    rows = [
+        _row("rcnmp", "default", -0.30, 0.01),
+        _row("cmaes", "default", -0.50, 0.05),
+        _row("cmaes", "tuned", -0.31, 0.10),
+    ]
+
+    def runs(key: str, best: list[float]) -> list[dict]:  # type: ignore[type-arg]
+        return [{"key": key, "seed": s, "best_reward": b} for s, b in enumerate(best)]
+
+    results = [  # RC-NMP+ a little ahead on every instance; the instances spread widely
+        *runs("rcnmp|default", [-0.1, -0.3, -0.5]),
+        *runs("cmaes|tuned", [-0.12, -0.31, -0.5 - 0.03]),
+        *runs("cmaes|default", [-0.4, -0.5, -0.6]),
+        {"key": "cmaes|default", "seed": 9, "best_reward": 0.0},  # no RC-NMP+ run: not paired
+    ]
+    p = protocol.paired(results, "rcnmp|default", "cmaes|tuned")
+    assert p["n"] == 3 and p["won"] == 3
+    assert p["mean"] == pytest.approx(0.02)
+    assert p["se"] == pytest.approx(np.std([0.02, 0.01, 0.03], ddof=1) / 3**0.5)
+    assert protocol.paired(results, "rcnmp|default", "bo|tuned") is None
+    promise = protocol.promise({"bottle_passing": rows}, {"bottle_passing": results})
+    assert promise[0].endswith("| paired, RC-NMP+ - CMA-ES defaults |")
+    assert promise[2].startswith("| bottle_passing | 3/3 / 3/3 | 20 / 20 | level | ahead |")
+    assert promise[2].endswith("| +0.02 ± 0.0058, 3/3 won | +0.2 ± 0.058, 3/3 won |")
+    assert promise[1].count("|") == promise[0].count("|")
+
+
 def test_a_candidate_default_is_judged_on_the_tuning_split_only(tmp_path: Path) -> None:
     cand = benchmark_script("candidate_defaults")
     items = ["train_steps=100", "initial_noise=rel:0.1", "units=action_range"]
