@@ -304,6 +304,7 @@ def evaluate(family: str, methods: Sequence[str], args: argparse.Namespace) -> l
                 row = {**by_out[job.out], "key": f"{method}|{kind}", "out": job.out}
                 row["optimizer_time"] = float(run.history[-1].get("optimizer_time") or 0.0)
                 row["generations"] = len(run.history)
+                row["first_generation_success"] = float(run.history[0].get("success_rate") or 0.0)
                 rows.append(row)
     return rows
 
@@ -336,6 +337,9 @@ def table(family: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "seconds_per_run": wall,
                 "optimizer_share": opt / wall if wall > 0 else math.nan,
                 "optimizer_s_per_generation": per_generation,
+                "first_generation_success": float(
+                    np.mean([r["first_generation_success"] for r in sel])
+                ),
             }
         )
     return out
@@ -358,7 +362,9 @@ def markdown(
         "a tuning split of other task instances (`benchmarks/tuned/<family>.toml`); these runs "
         "are on the test split only. Successes: runs with a success within the budget; median "
         "rollouts to the first success over those; best reward at the budget, mean ± s.e. over "
-        "the instances; optimizer share: the run's time in ask and tell.",
+        "the instances; first generation passing: the share of the first generation's "
+        "rollouts with a success, averaged over the instances; optimizer share: the run's time "
+        "in ask and tell.",
     ]
     lines += [
         "",
@@ -388,16 +394,17 @@ def markdown(
             f"## {family}: `{f.env}`, {f.budget} rollouts, {len(f.test)} test instances",
             "",
             "| method | settings | successes | median rollouts to first success "
-            "| best reward (mean ± s.e.) | s per run | optimizer share "
+            "| first generation passing | best reward (mean ± s.e.) | s per run | optimizer share "
             "| optimizer s per generation |",
-            "|---|---|---:|---:|---:|---:|---:|---:|",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for t in rows:
             med = "—" if t["median_first_success"] is None else f"{t['median_first_success']:g}"
             se = "" if math.isnan(t["best_reward_se"]) else f" ± {t['best_reward_se']:.4g}"
             lines.append(
                 f"| {LABELS[t['method']]} | {t['settings']} | {t['successes']}/{t['runs']} "
-                f"| {med} | {t['best_reward_mean']:.4g}{se} | {t['seconds_per_run']:.1f} "
+                f"| {med} | {t['first_generation_success']:.1%} "
+                f"| {t['best_reward_mean']:.4g}{se} | {t['seconds_per_run']:.1f} "
                 f"| {t['optimizer_share']:.0%} | {t['optimizer_s_per_generation']:.3g} |"
             )
     return "\n".join(lines) + "\n"

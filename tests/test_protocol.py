@@ -135,6 +135,22 @@ def test_the_promise_pairs_the_runs_instance_by_instance(protocol) -> None:  # t
     assert promise[1].count("|") == promise[0].count("|")
 
 
+def test_the_tables_report_the_first_generations_passing_share(protocol) -> None:  # type: ignore[no-untyped-def]
+    def run(kind: str, seed: int, share: float, first: int | None) -> dict:  # type: ignore[type-arg]
+        return {"key": f"rcnmp|{kind}", "seed": seed, "best_reward": -0.2, "first_success": first,
+                "seconds": 8.0, "optimizer_time": 4.0, "generations": 20,
+                "first_generation_success": share}  # fmt: skip
+
+    runs = [run("default", 0, 0.1, 3), run("default", 1, 0.0, 30), run("tuned", 0, 0.5, 1)]
+    rows = protocol.table("bottle_passing", runs)
+    assert [r["first_generation_success"] for r in rows] == [pytest.approx(0.05), 0.5]
+    assert rows[0]["median_first_success"] == 16.5
+    text = protocol.markdown({"bottle_passing": rows}, "protocol.py", 60.0, 60.0)
+    default, tuned = text.splitlines()[-2:]
+    assert default.startswith("| RC-NMP+ | default | 2/2 | 16.5 | 5.0% | -0.2 ± 0 |")
+    assert tuned.startswith("| RC-NMP+ | tuned | 1/1 | 1 | 50.0% | -0.2 |")
+
+
 def test_a_candidate_default_is_judged_on_the_tuning_split_only(tmp_path: Path) -> None:
     cand = benchmark_script("candidate_defaults")
     items = ["train_steps=100", "initial_noise=rel:0.1", "units=action_range"]
