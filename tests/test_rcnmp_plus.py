@@ -522,6 +522,27 @@ def test_initial_noise_spread_gives_each_variant_its_own_scale() -> None:
     assert np.corrcoef(np.log(sigma), np.log(moves))[0, 1] > 0.8
 
 
+def test_absolute_noise_in_a_box_of_another_scale_warns() -> None:
+    import warnings
+
+    def warned(**settings: object) -> list[str]:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            RCNMPOptimizer(np.zeros((50, 2)), seed=0, **settings)
+        return [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
+
+    (millimetres,) = warned(bounds=(-500.0, 500.0))
+    assert "0.0001 of the action box's extent" in millimetres
+    assert "units='action_range'" in millimetres
+    (one_wide_dim,) = warned(bounds=([-500.0, -0.5], [500.0, 0.5]))  # one dimension off is enough
+    assert "0.0001 to 0.1" in one_wide_dim
+    assert warned(bounds=([-0.02, -1.0], [0.02, 1.0]))  # noise larger than half the box
+    assert warned() == []  # unbounded: nothing to compare with
+    assert warned(bounds=(-np.pi, np.pi)) == []  # radians in a full turn
+    assert warned(bounds=(-500.0, 500.0), units="action_range") == []  # fractions of the box
+    assert warned(bounds=(-500.0, 500.0), mutation_sigma=5.0, initial_noise=7.5) == []
+
+
 def test_new_state_round_trips_exactly() -> None:
     opt = _told(generations=3, mutation_adaptation="one_fifth", mutation_shape="learned")
     state = opt.state_dict()

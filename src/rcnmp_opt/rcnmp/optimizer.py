@@ -24,6 +24,7 @@ network never sees the task's reward scale.
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any
 
 import numpy as np
@@ -175,6 +176,7 @@ class RCNMPOptimizer(BaseOptimizer):
         self.times = torch.linspace(0.0, 1.0, self.horizon, dtype=torch.float32)
         self.unit = unit_scale(c.units, self.low, self.high)
         """array (d,): one unit of the scales (``units``) in trajectory units, per dimension."""
+        _warn_if_noise_misfits_box(c, self.low, self.high)
         self.normalizer = Normalizer(
             c.training.normalization, c.training.normalization_floor * self.unit
         )
@@ -578,6 +580,39 @@ class RCNMPOptimizer(BaseOptimizer):
         self.stalled = int(state.get("stalled", 0))
         self.succeeded = bool(state.get("succeeded", False))
         self.refine_share = float(state.get("refine_share", self.config.population.refine_fraction))
+
+
+NOISE_TO_BOX = (0.005, 0.5)
+"""The range of the mutation noise over the action box's extent outside which
+:func:`_warn_if_noise_misfits_box` warns (the protocol's tasks lie between 0.016 and 0.14)."""
+
+
+def _warn_if_noise_misfits_box(config: RCNMPConfig, low: np.ndarray, high: np.ndarray) -> None:
+    """Warn when the absolute noise (``units="trajectory"``) is tiny or huge next to a bounded
+    dimension of the action box: the defaults were chosen for trajectories about a unit wide,
+    so a task in millimetres or degrees would be searched at a hundredth of its scale."""
+    if config.units != "trajectory" or not config.mutation.enabled:
+        return
+    dim = low.shape[-1]
+    extent = (np.asarray(high, np.float64) - np.asarray(low, np.float64)).reshape(-1, dim).min(0)
+    bounded = np.isfinite(extent) & (extent > 0)
+    if not bounded.any():
+        return
+    sigma = config.mutation.sigma
+    ratio = sigma / extent[bounded]
+    lo, hi = NOISE_TO_BOX
+    if lo <= ratio.min() and ratio.max() <= hi:
+        return
+    share = f"{ratio.min():.2g}" + ("" if ratio.min() == ratio.max() else f" to {ratio.max():.2g}")
+    warnings.warn(
+        f"the mutation noise ({sigma:g}, in the trajectory's units) is {share} of the action "
+        f"box's extent per dimension ({np.round(extent, 4).tolist()}), "
+        f"outside [{lo:g}, {hi:g}]: the defaults are absolute, chosen for trajectories about a "
+        "unit wide. Set units='action_range' (the scales become fractions of the box) or "
+        "mutation_sigma, initial_noise, mutation_min and normalize_floor in your task's units",
+        UserWarning,
+        stacklevel=3,
+    )
 
 
 def _device(name: str) -> torch.device:
