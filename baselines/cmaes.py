@@ -146,6 +146,8 @@ class CMAES(BaseOptimizer):
         self._es, self._random = self._new_strategy(self.basis.n_params(self.dim), self._cma_seed)
         self._buffer_x: list[np.ndarray] = []
         self._buffer_f: list[float] = []
+        self._queue: list[np.ndarray] = []
+        """Solutions pycma sampled and no candidate carries yet (:meth:`_cma_ask`)."""
         self._asked_since_tell = False
         self._worst_f = -math.inf
 
@@ -167,15 +169,25 @@ class CMAES(BaseOptimizer):
 
     # ------------------------------------------------------------------ pycma calls
     def _cma_ask(self, n: int) -> list[np.ndarray]:
-        with self._random:
-            xs = self._es.ask(n)
+        """``n`` solutions: those pycma sampled before and no candidate took, then a new sample
+        of at least a whole population. pycma puts the directions it injects (its selective
+        mirrors, for populations under 6) among the first solutions of a sample and refuses to
+        go on if a sample leaves them unused, so ``ask(1)`` at a time takes them from one
+        population-sized sample instead of asking pycma for one solution at a time."""
+        xs, self._queue = self._queue[:n], self._queue[n:]
+        if len(xs) < n:
+            with self._random:
+                fresh = self._es.ask(max(n - len(xs), self.config.population_size))
+            fresh = [np.array(x, dtype=np.float64) for x in fresh]
+            xs, self._queue = xs + fresh[: n - len(xs)], fresh[n - len(xs) :]
         self._asked_since_tell = True
-        return [np.array(x, dtype=np.float64) for x in xs]
+        return xs
 
     def _cma_tell(self, xs: np.ndarray, fs: np.ndarray) -> None:
         with self._random:
             self._es.tell(list(xs), [float(f) for f in fs])
         self._asked_since_tell = False
+        self._queue = []  # sampled from the distribution before this update
 
     # ------------------------------------------------------------------ hooks
     def _propose(self, n: int) -> list[Proposal]:
@@ -233,6 +245,7 @@ class CMAES(BaseOptimizer):
             "numpy_random": random_state_to_plain(self._random.state),
             "buffer_x": np.array(self._buffer_x).reshape(-1, self.basis.n_params(self.dim)),
             "buffer_f": np.array(self._buffer_f, dtype=np.float64),
+            "queue_x": np.array(self._queue).reshape(-1, self.basis.n_params(self.dim)),
             "asked_since_tell": self._asked_since_tell,
             "worst_f": self._worst_f,
         }
@@ -263,8 +276,10 @@ class CMAES(BaseOptimizer):
             raise CheckpointError(
                 f"CMAES state buffers {len(buffer_x)} solutions but {len(buffer_f)} values"
             )
+        queue = np.asarray(state.get("queue_x", np.empty((0, n_params))), np.float64)
         self.basis, self._cma_seed, self._es, self._random = basis, seed, es, random
         self._buffer_x, self._buffer_f = list(buffer_x), buffer_f
+        self._queue = list(queue.reshape(-1, n_params))
         self._asked_since_tell = bool(state["asked_since_tell"])
         self._worst_f = float(state["worst_f"])
 

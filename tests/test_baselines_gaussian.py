@@ -250,6 +250,40 @@ def test_cmaes_buffers_generations_smaller_than_the_population() -> None:
     assert told_f[7] > np.max(np.delete(told_f, 7))  # the failure ranks worst
 
 
+@pytest.mark.parametrize("population", [4, 5, 12])
+def test_cmaes_asked_one_at_a_time_asks_what_a_whole_generation_asks(population: int) -> None:
+    # pycma's selective mirrors (populations under 6) are injected among a sample's first
+    # solutions; asking pycma for one at a time left them unused and pycma refused to go on
+    def run(n: int) -> np.ndarray:
+        opt = CMAES(np.zeros((20, 2)), seed=4, n_basis=3, population_size=population)
+        asked = []
+        while opt.evaluations < 8 * population:
+            cands = opt.ask(n)
+            opt.tell(cands, [_smooth_reward(c.trajectory) for c in cands])
+            asked += [c.params for c in cands]
+        assert opt._es.countiter == 8
+        return np.stack(asked)
+
+    np.testing.assert_array_equal(run(1), run(population))
+
+
+def test_cmaes_round_trip_between_single_asks(tmp_path) -> None:
+    opt = CMAES(np.zeros((20, 2)), seed=2, n_basis=3, population_size=5)
+    for _ in range(7):  # a generation and two of the next: three solutions wait in the queue
+        (c,) = opt.ask(1)
+        opt.tell([c], [_smooth_reward(c.trajectory)])
+    opt.save(tmp_path / "queue.pt")
+    loaded = CMAES.load(tmp_path / "queue.pt")
+    assert len(loaded._queue) == 3
+    for _ in range(9):
+        (mine,), (theirs,) = opt.ask(1), loaded.ask(1)
+        np.testing.assert_array_equal(mine.params, theirs.params)
+        reward = _smooth_reward(mine.trajectory)
+        opt.tell([mine], [reward])
+        loaded.tell([theirs], [reward])
+    np.testing.assert_array_equal(opt.mean, loaded.mean)
+
+
 def test_cmaes_late_tells_join_the_next_generation() -> None:
     opt = _small(CMAES)
     told = _spy_on_pycma_tells(opt)
