@@ -34,7 +34,11 @@ iterations, which pycma caps at 20,000 entries, for its stagnation criterion (th
 consults it). A checkpoint is tied to its pycma version (the private attributes differ between
 versions); another version refuses it.
 
-Population sizes. ``ask(n)`` samples ``n`` solutions from the current distribution for any ``n``.
+Population sizes. ``ask(n)`` samples ``n`` solutions from the current distribution for any ``n``;
+for ``n`` under lambda it hands out solutions of one lambda-sized pycma sample, the rest kept for
+the next ``ask`` until the update (pycma puts its injected directions, the selective mirrors of
+populations under 6, among a sample's first solutions and refuses to update when a sample left
+them unused), so one at a time asks what a whole generation asks.
 pycma's update is defined for ``population_size`` (lambda) solutions and refuses fewer than mu;
 so told evaluations are buffered and passed to pycma in one ``tell`` as soon as at least lambda
 have been gathered (more than lambda are all told together: pycma ranks them and recombines the
