@@ -111,6 +111,8 @@ def test_new_fields_are_validated() -> None:
         dict(mutation_adaptation="cma"),
         dict(initial_knots=2),
         dict(initial_noise_spread=0.5),
+        dict(initial_noise_spread=float("inf")),
+        dict(initial_noise_spread=True),
         dict(replay_keep_elite=-1),
         dict(elite_latent_scale=-0.1),
         dict(refine_fraction=1.5),

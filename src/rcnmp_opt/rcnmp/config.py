@@ -24,6 +24,7 @@ described in ``docs/method.md``; reproducing the paper in ``docs/reproducing.md`
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar, Literal
 
 from rcnmp_opt.core.config import (
@@ -301,10 +302,11 @@ class MutationSettings(SettingsGroup):
         for name in ("sigma", "decay", "sigma_min", "adaptation_rate", "crossover_scale"):
             check_number(self, name)
         check_number(self, "initial_sigma", optional=True)
-        if not (isinstance(self.initial_spread, (int, float)) and self.initial_spread >= 1):
-            raise ValueError(
-                f"initial_noise_spread must be a number >= 1, got {self.initial_spread!r}"
-            )
+        spread = self.initial_spread
+        if isinstance(spread, bool) or not (
+            isinstance(spread, (int, float)) and math.isfinite(spread) and spread >= 1
+        ):
+            raise ValueError(f"initial_noise_spread must be a finite number >= 1, got {spread!r}")
         check_number(self, "sigma_max", optional=True)
         if self.sigma_max is not None and self.sigma_max < self.sigma:
             raise ValueError(
