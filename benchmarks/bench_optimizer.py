@@ -139,7 +139,11 @@ def main() -> None:
         print(f"final training loss, {ref_name}: {r['loss']:.3f} (NLL per point {r['nll']:.3f})")
         print(f"training steps per generation, {ref_name}: mean {statistics.mean(ref_steps):.0f}")
     print(f"first success told: {'yes' if opt.succeeded else 'no'}")
-    print(f"target 0.3 s (1.0 s before): {'met' if med <= 0.3 else 'MISSED'}")
+    verdict = "met" if med <= 0.3 else "MISSED"
+    if ref_times:  # name what is judged: the timed setting, and the reference beside it
+        ref_verdict = "met" if statistics.median(ref_times) <= 0.3 else "MISSED"
+        verdict = f"the timed setting {verdict}, {ref_name} {ref_verdict}"
+    print(f"target 0.3 s (1.0 s before): {verdict}")
 
 
 if __name__ == "__main__":
