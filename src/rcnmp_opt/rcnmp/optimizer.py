@@ -590,7 +590,8 @@ NOISE_TO_BOX = (0.005, 0.5)
 def _warn_if_noise_misfits_box(config: RCNMPConfig, low: np.ndarray, high: np.ndarray) -> None:
     """Warn when the absolute noise (``units="trajectory"``) is tiny or huge next to a bounded
     dimension of the action box: the defaults were chosen for trajectories about a unit wide,
-    so a task in millimetres or degrees would be searched at a hundredth of its scale."""
+    so a task in millimetres would be searched at a thousandth of that scale, one in degrees at
+    a fiftieth."""
     if config.units != "trajectory" or not config.mutation.enabled:
         return
     dim = low.shape[-1]
