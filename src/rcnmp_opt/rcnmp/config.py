@@ -24,7 +24,6 @@ described in ``docs/method.md``; reproducing the paper in ``docs/reproducing.md`
 
 from __future__ import annotations
 
-import math
 from typing import Any, ClassVar, Literal
 
 from rcnmp_opt.core.config import (
@@ -302,11 +301,10 @@ class MutationSettings(SettingsGroup):
         for name in ("sigma", "decay", "sigma_min", "adaptation_rate", "crossover_scale"):
             check_number(self, name)
         check_number(self, "initial_sigma", optional=True)
-        spread = self.initial_spread
-        if isinstance(spread, bool) or not (
-            isinstance(spread, (int, float)) and math.isfinite(spread) and spread >= 1
-        ):
-            raise ValueError(f"initial_noise_spread must be a finite number >= 1, got {spread!r}")
+        check_number(self, "initial_spread")
+        if self.initial_spread < 1:
+            spread = self.initial_spread
+            raise ValueError(f"initial_noise_spread must be at least 1, got {spread!r}")
         check_number(self, "sigma_max", optional=True)
         if self.sigma_max is not None and self.sigma_max < self.sigma:
             raise ValueError(

@@ -49,6 +49,7 @@ from rcnmp_opt.rcnmp.strategies import (
     REWARD_CONDITIONS,
     STEP_SIZES,
     Normalizer,
+    box_extent,
     unit_scale,
 )
 
@@ -594,8 +595,7 @@ def _warn_if_noise_misfits_box(config: RCNMPConfig, low: np.ndarray, high: np.nd
     a fiftieth."""
     if config.units != "trajectory" or not config.mutation.enabled:
         return
-    dim = low.shape[-1]
-    extent = (np.asarray(high, np.float64) - np.asarray(low, np.float64)).reshape(-1, dim).min(0)
+    extent = box_extent(low, high)
     bounded = np.isfinite(extent) & (extent > 0)
     if not bounded.any():
         return

@@ -97,12 +97,18 @@ def unit_scale(units: str, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     (bounds of shape (T, d)), its smallest over time, and 1 where it is unbounded or empty."""
     if units not in UNITS:
         raise ValueError(f"units must be one of {UNITS}, got {units!r}")
-    dim = low.shape[-1]
     if units == "trajectory":
-        return np.ones(dim)
-    extent = (np.asarray(high, np.float64) - np.asarray(low, np.float64)).reshape(-1, dim)
-    per_dim = extent.min(axis=0)
+        return np.ones(low.shape[-1])
+    per_dim = box_extent(low, high)
     return np.where(np.isfinite(per_dim) & (per_dim > 0), per_dim, 1.0)
+
+
+def box_extent(low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """The action box's extent ``high - low`` per dimension, its smallest over time, shape (d,)
+    (inf where unbounded, 0 where empty)."""
+    dim = low.shape[-1]
+    extent = (np.asarray(high, np.float64) - np.asarray(low, np.float64)).reshape(-1, dim)
+    return extent.min(axis=0)
 
 
 NORMALIZATIONS = ("none", "mean", "best")
