@@ -39,7 +39,6 @@ import logging
 import math
 import os
 import socket
-import subprocess
 import sys
 import time
 from collections import deque
@@ -260,7 +259,7 @@ for pid, start in seen.items():
             pass
 """
 
-_reapers: list[Any] = []  # their stdin pipes stay open as long as this process lives
+_reapers: list[int] = []  # the write ends of their stdin pipes, open as long as this process lives
 
 
 def _reap_after_exit() -> None:
@@ -284,17 +283,24 @@ def _reap_after_exit() -> None:
             roots.append(name)
     if not roots:  # joined a running cluster: its processes are not ours
         return
+    # Spawned without a Popen object, which would warn at exit that it is still running: it is
+    # meant to. Both pipe ends are close-on-exec; the reaper gets the read end as its stdin.
+    read, write = os.pipe()
+    to_null = (os.O_WRONLY, 0)
+    actions = [
+        (os.POSIX_SPAWN_DUP2, read, 0),
+        (os.POSIX_SPAWN_OPEN, 1, os.devnull, *to_null),
+        (os.POSIX_SPAWN_OPEN, 2, os.devnull, *to_null),
+    ]
+    argv = [sys.executable, "-c", _REAPER, *roots]
     try:
-        reaper = subprocess.Popen(
-            [sys.executable, "-c", _REAPER, *roots],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            start_new_session=True,
-        )
+        os.posix_spawn(sys.executable, argv, os.environ, file_actions=actions, setsid=True)
     except OSError:  # best effort
+        os.close(write)
         return
-    _reapers.append(reaper)
+    finally:
+        os.close(read)
+    _reapers.append(write)
 
 
 # ---------------------------------------------------------------------------------- actors
