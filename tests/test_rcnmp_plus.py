@@ -545,6 +545,47 @@ def test_absolute_noise_in_a_box_of_another_scale_warns() -> None:
     assert warned(bounds=(-500.0, 500.0), mutation_sigma=5.0, initial_noise=7.5) == []
 
 
+def test_drift_candidates_carry_the_best_on_along_its_last_move() -> None:
+    opt = _told(generations=1, drift_candidates=3)
+    assert opt.drift_from is None  # one generation told: the best has not moved yet
+    assert all(c.origin != "best+drift" for c in opt.ask())
+    opt = _told(generations=3, drift_candidates=3)
+    assert opt.drift_from is not None
+    best = opt.buffer.trajectories[opt.buffer.best_index()].copy()
+    move = best - opt.drift_from
+    assert np.abs(move).max() > 0
+    opt.drift_step = 2.0
+    cands = opt.ask()
+    drift = [c for c in cands if c.origin == "best+drift"]
+    assert len(drift) == 3 and len(cands) == 12 and cands[-3:] == drift
+    for c, k in zip(drift, [1.0, 2.0, 4.0], strict=True):  # factors of 2 centred on the step
+        np.testing.assert_allclose(c.trajectory, best + k * move)
+    # The multiplier doubles when a drift candidate beats the best, halves when none does, and
+    # the drift's rewards move neither the model's step size nor its success share.
+    model_step = opt.step_size.sigma
+    rewards = [1e6 if c.origin == "best+drift" else -1e6 for c in cands]
+    opt.tell(cands, rewards)
+    assert opt.drift_step == 4.0 and opt.step_size.success_rate == 0.0
+    assert opt.step_size.sigma < model_step
+    np.testing.assert_array_equal(opt.drift_from, best)  # the move it made is the next move
+    clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **opt.state_dict()["config"])
+    clone.load_state_dict(opt.state_dict())
+    assert clone.drift_step == 4.0
+    np.testing.assert_array_equal(clone.drift_from, opt.drift_from)
+    cands = opt.ask()
+    opt.tell(cands, [-1e6] * len(cands))
+    assert opt.drift_step == 2.0
+    # Kept in the action box; refused when negative or not an integer.
+    boxed = _told(generations=3, drift_candidates=2, bounds=(-0.5, 0.5))
+    boxed.drift_from = boxed.buffer.trajectories[boxed.buffer.best_index()] - 0.3
+    far = [c.trajectory for c in boxed.ask() if c.origin == "best+drift"]
+    assert len(far) == 2 and np.all(np.abs(np.stack(far)) <= 0.5)
+    assert np.isclose(np.stack(far), 0.5).mean() > 0.5  # a move of 0.3, carried on 0.7 and 1.4x
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="drift_candidates"):
+            RCNMPConfig(drift_candidates=bad)
+
+
 def test_new_state_round_trips_exactly() -> None:
     opt = _told(generations=3, mutation_adaptation="one_fifth", mutation_shape="learned")
     state = opt.state_dict()

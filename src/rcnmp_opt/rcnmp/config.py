@@ -186,6 +186,7 @@ class PopulationSettings(SettingsGroup):
         "latents": "latent_sampling",
         "elite_scale": "elite_latent_scale",
         "elite_adaptation": "elite_latent_adaptation",
+        "drift": "drift_candidates",
     }
 
     latents: Literal["prior", "posterior", "elite", "elite_gaussian"] = "elite"
@@ -214,9 +215,12 @@ class PopulationSettings(SettingsGroup):
     """Run the local search from the start, or once a told rollout's info reported success."""
     refine_share: Literal["fixed", "credit"] = "credit"
     """The local search's share: refine_fraction, or moved by how often it makes the best."""
+    drift: int = 0
+    """Candidates a generation that carry the best on along its last move (0: none)."""
 
     def __post_init__(self) -> None:
         check_choice(self, "latents", LATENT_SAMPLERS)
+        check_int(self, "drift", 0)
         check_number(self, "elite_scale")
         check_choice(self, "elite_adaptation", ("fixed", "step_size"))
         check_number(self, "prior_variance_max", positive=True)

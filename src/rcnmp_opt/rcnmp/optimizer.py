@@ -53,9 +53,13 @@ from rcnmp_opt.rcnmp.strategies import (
     unit_scale,
 )
 
-__all__ = ["REFINE_ORIGIN", "RCNMPConfig", "RCNMPOptimizer"]
+__all__ = ["DRIFT_ORIGIN", "REFINE_ORIGIN", "RCNMPConfig", "RCNMPOptimizer"]
 
 REFINE_ORIGIN = "best+mutation"
+DRIFT_ORIGIN = "best+drift"
+"""Origin of the candidates that carry the best on along its last move (``drift_candidates``)."""
+DRIFT_STEPS = (0.125, 8.0)
+"""The range of the drift's multiplier of the best's last move (halved or doubled a generation)."""
 """The origin of the refinement candidates (``population.refine_fraction``)."""
 
 FLUSH_EVERY: int | None = 50
@@ -199,6 +203,10 @@ class RCNMPOptimizer(BaseOptimizer):
         between one candidate and ``refine_fraction``)."""
         self.stalled = 0
         """Generations told since the buffer's best last improved (``refine_patience``)."""
+        self.drift_step = 1.0
+        """Multiplier of the best's last move that the drift candidates centre on."""
+        self.drift_from: np.ndarray | None = None
+        """The best trajectory before the best last improved, (T, d); None before that."""
         self.succeeded = False
         """Whether a told rollout's info reported ``success`` (``refine_start="success"``)."""
         self.trained_steps = 0
@@ -233,7 +241,8 @@ class RCNMPOptimizer(BaseOptimizer):
         n_refine = round(n * self.refine_share) if refine else 0
         if refine and p.refine_share == "credit" and p.refine_fraction > 0 and n > 1:
             n_refine = max(1, n_refine)  # one at least, to keep judging the local search
-        n_model = n - n_refine
+        n_drift = min(p.drift, n - n_refine - 1) if self.drift_from is not None else 0
+        n_model = n - n_refine - max(n_drift, 0)
         n_cross = (
             int(n_model * p.crossover_fraction) // 2 * 2 if p.crossover and n_model >= 2 else 0
         )
@@ -260,7 +269,21 @@ class RCNMPOptimizer(BaseOptimizer):
             ids = range(first, first + n_refine)
             trajs = np.concatenate([trajs, self.refinement.propose(self, n_refine, ids)])
             origins += [REFINE_ORIGIN] * n_refine
+        if n_drift > 0:  # the best carried on along its last move
+            trajs = np.concatenate([trajs, self._drift(n_drift)])
+            origins += [DRIFT_ORIGIN] * n_drift
         return [Proposal(t, o) for t, o in zip(trajs, origins, strict=True)]
+
+    def _drift(self, n: int) -> np.ndarray:
+        """``n`` trajectories (n, T, d) ``best + k * (best - drift_from)``, kept in the action
+        box, with ``k`` on a ladder of factors of 2 centred on :attr:`drift_step` in log scale
+        (one candidate: ``k = drift_step``): a line search along the best's last move, as the
+        mean of CMA-ES moves along the selection's."""
+        assert self.drift_from is not None
+        best = self.buffer.trajectories[self.buffer.best_index()]
+        k = self.drift_step * 2.0 ** (np.arange(n) - (n - 1) / 2)
+        moved = best + k[:, None, None] * (best - self.drift_from)
+        return np.clip(moved, self.low, self.high)
 
     def _initial_population(self, n: int) -> list[Proposal]:
         """The initial trajectories, then noisy variants of them (smoother and wider than later
@@ -420,13 +443,19 @@ class RCNMPOptimizer(BaseOptimizer):
         self.succeeded = self.succeeded or any(
             bool(e.info.get("success")) for e in batch if e.info and not e.failed
         )
-        model = [e.reward for e in batch if e.candidate.origin != REFINE_ORIGIN]
+        if improved and reference is not None:
+            self.drift_from = reference
+        model = [e.reward for e in batch if _from_model(e)]
         local = [e for e in batch if e.candidate.origin == REFINE_ORIGIN]
+        drift = [e.reward for e in batch if e.candidate.origin == DRIFT_ORIGIN]
         draws = self._told_draws(batch)
         if threshold is not None and model:  # 7. adapt (failed rollouts are -inf: no success)
             self.step_size.adapt(np.array(model), float(threshold), draws)
+        if best is not None and drift:  # the drift's multiplier: doubled when it beat the best
+            factor = 2.0 if max(drift) > best else 0.5
+            self.drift_step = float(np.clip(self.drift_step * factor, *DRIFT_STEPS))
         if reference is not None:  # the knots' shape learns from the model's successful steps
-            told = [e for e in batch if e.candidate.origin != REFINE_ORIGIN and not e.failed]
+            told = [e for e in batch if _from_model(e) and not e.failed]
             told.sort(key=lambda e: -e.reward)
             if told:
                 trajs = np.stack([e.candidate.trajectory for e in told])
@@ -520,11 +549,7 @@ class RCNMPOptimizer(BaseOptimizer):
         (a candidate asked before a checkpoint restore has none)."""
         if self._knot_draws is None:
             return None
-        held = [
-            self._knot_draws.pop(e.candidate.id, None)
-            for e in batch
-            if e.candidate.origin != REFINE_ORIGIN
-        ]
+        held = [self._knot_draws.pop(e.candidate.id, None) for e in batch if _from_model(e)]
         if len(self._knot_draws) > 20 * self.config.population_size:  # never told: forget
             for key in sorted(self._knot_draws)[: len(self._knot_draws) // 2]:
                 del self._knot_draws[key]
@@ -548,6 +573,8 @@ class RCNMPOptimizer(BaseOptimizer):
             "stalled": self.stalled,
             "succeeded": self.succeeded,
             "refine_share": self.refine_share,
+            "drift_step": self.drift_step,
+            "drift_from": self.drift_from,
         }
 
     def _load_algo_state(self, state: dict[str, Any]) -> None:
@@ -581,6 +608,20 @@ class RCNMPOptimizer(BaseOptimizer):
         self.stalled = int(state.get("stalled", 0))
         self.succeeded = bool(state.get("succeeded", False))
         self.refine_share = float(state.get("refine_share", self.config.population.refine_fraction))
+        self.drift_step = float(state.get("drift_step", 1.0))
+        drift_from = state.get("drift_from")
+        if drift_from is not None:
+            drift_from = np.asarray(drift_from, np.float64)
+            if drift_from.shape != (self.horizon, self.dim):
+                raise ValueError(
+                    f"drift_from must have shape {(self.horizon, self.dim)}, got {drift_from.shape}"
+                )
+        self.drift_from = drift_from
+
+
+def _from_model(e: Evaluation) -> bool:
+    """Whether a told candidate came from the model (not the local search or the drift)."""
+    return e.candidate.origin not in (REFINE_ORIGIN, DRIFT_ORIGIN)
 
 
 NOISE_TO_BOX = (0.005, 0.5)
