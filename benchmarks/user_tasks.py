@@ -1,11 +1,17 @@
 """RC-NMP+ against CMA-ES on tasks in a user's own units, with each one's defaults.
 
-Two tasks the package was not designed on:
+Tasks the package was not designed on:
 
 - ``arm``: ``ViaArm3-v0`` from ``examples/mytasks.py``, joint angles of a 3-link planar arm in
   radians (action box [-pi, pi], 100 x 3), reward minus the hand's distance (m) to two via points;
 - ``reacher``: Gymnasium's ``Reacher-v5`` wrapped by :class:`rcnmp_opt.envs.OpenLoop` as a
-  50-step open-loop torque trajectory (N m, box [-1, 1]), reward the episode's return.
+  50-step open-loop torque trajectory (N m, box [-1, 1]), reward the episode's return;
+- ``pendulum``, ``cheetah``, ``swimmer``, ``mountain_car`` (``--tasks``, not run by default):
+  Gymnasium's ``Pendulum-v1`` (100 x 1, N m, box [-2, 2]), ``HalfCheetah-v5`` (100 x 6, box
+  [-1, 1]), ``Swimmer-v5`` (100 x 2, box [-1, 1]) and ``MountainCarContinuous-v0`` (200 x 1, box
+  [-1, 1]) as open-loop control sequences in the same way, judged on no tuning split at all.
+
+Every run of a task scores its rollouts on one instance, the inner environment reset with seed 0.
 
 Each method runs ``--budget`` rollouts per seed from ``from_env(env, seed=s)`` with the defaults,
 and the RC-NMP variants of :data:`VARIANTS` change only what they name (``docs/method.md``,
@@ -14,6 +20,8 @@ and the RC-NMP variants of :data:`VARIANTS` change only what they name (``docs/m
 
     .venv/bin/python benchmarks/user_tasks.py                       # both tasks, 3 seeds
     .venv/bin/python benchmarks/user_tasks.py --tasks arm --methods cmaes,rcnmp-range --seeds 5
+    .venv/bin/python benchmarks/user_tasks.py --tasks pendulum,cheetah,swimmer,mountain_car \
+        --methods cmaes,rcnmp --seeds 5
 """
 
 from __future__ import annotations
@@ -93,7 +101,12 @@ def register_my_tasks() -> None:
 TASKS: dict[str, Callable[[], gym.Env]] = {
     "arm": lambda: gym.make("ViaArm3-v0"),
     "reacher": lambda: OpenLoop("Reacher-v5", 50),
+    "pendulum": lambda: OpenLoop("Pendulum-v1", 100),
+    "cheetah": lambda: OpenLoop("HalfCheetah-v5", 100),
+    "swimmer": lambda: OpenLoop("Swimmer-v5", 100),
+    "mountain_car": lambda: OpenLoop("MountainCarContinuous-v0", 200),
 }
+"""Task name -> a new environment of it (``--tasks``; the default runs the first two)."""
 
 
 def run(
