@@ -234,9 +234,11 @@ def check_int(obj: Any, name: str, minimum: int = 0, *, optional: bool = False) 
     if optional and value is None:
         return
     if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum:
-        what = "a positive" if minimum == 1 else f"an integer >= {minimum}, i.e. a"
+        what = {0: "a non-negative integer", 1: "a positive integer"}.get(
+            minimum, f"an integer >= {minimum}"
+        )
         tail = " or None" if optional else ""
-        raise ValueError(f"{_label(obj, name)} must be {what} integer{tail}, got {value!r}")
+        raise ValueError(f"{_label(obj, name)} must be {what}{tail}, got {value!r}")
 
 
 def check_positive_int(obj: Any, name: str) -> None:

@@ -504,7 +504,7 @@ def _draw_fidelity(ax: Any, algos: dict[str, list[RunData]], colors: dict[str, s
     ax.set_ylabel("distance to the buffer's trajectories\nof that reward (trajectory units)")
     ax.set_title(
         "RC-NMP conditional fidelity: does the reward condition steer the model?\n"
-        "what the model decodes at a reward vs the tried trajectories of that reward "
+        "what the model decodes at a reward vs the tried trajectories of that reward\n"
         "(lower: closer; docs/method.md)",
         fontsize="x-small",
     )
