@@ -275,15 +275,15 @@ class RCNMPOptimizer(BaseOptimizer):
         return [Proposal(t, o) for t, o in zip(trajs, origins, strict=True)]
 
     def _drift(self, n: int) -> np.ndarray:
-        """``n`` trajectories (n, T, d) ``best + k * (best - drift_from)``, kept in the action
-        box, with ``k`` on a ladder of factors of 2 centred on :attr:`drift_step` in log scale
-        (one candidate: ``k = drift_step``): a line search along the best's last move, as the
-        mean of CMA-ES moves along the selection's."""
+        """``n`` trajectories (n, T, d) ``best + k * (best - drift_from)`` (``ask`` keeps them in
+        the action box), with ``k`` on a ladder of factors of 2 centred on :attr:`drift_step` in
+        log scale (one candidate: ``k = drift_step``): a line search along the best's last move,
+        as the mean of CMA-ES moves along the selection's."""
         assert self.drift_from is not None
         best = self.buffer.trajectories[self.buffer.best_index()]
         k = self.drift_step * 2.0 ** (np.arange(n) - (n - 1) / 2)
-        moved = best + k[:, None, None] * (best - self.drift_from)
-        return np.clip(moved, self.low, self.high)
+        moved: np.ndarray = best + k[:, None, None] * (best - self.drift_from)
+        return moved
 
     def _initial_population(self, n: int) -> list[Proposal]:
         """The initial trajectories, then noisy variants of them (smoother and wider than later
