@@ -56,11 +56,11 @@ from rcnmp_opt.rcnmp.strategies import (
 __all__ = ["DRIFT_ORIGIN", "REFINE_ORIGIN", "RCNMPConfig", "RCNMPOptimizer"]
 
 REFINE_ORIGIN = "best+mutation"
+"""The origin of the refinement candidates (``population.refine_fraction``)."""
 DRIFT_ORIGIN = "best+drift"
-"""Origin of the candidates that carry the best on along its last move (``drift_candidates``)."""
+"""The origin of the candidates carrying the best on along its last move (``drift_candidates``)."""
 DRIFT_STEPS = (0.125, 8.0)
 """The range of the drift's multiplier of the best's last move (halved or doubled a generation)."""
-"""The origin of the refinement candidates (``population.refine_fraction``)."""
 
 FLUSH_EVERY: int | None = 50
 """Adam steps between two :func:`flush_tiny_moments` calls of a training (None: never, which
@@ -241,8 +241,8 @@ class RCNMPOptimizer(BaseOptimizer):
         n_refine = round(n * self.refine_share) if refine else 0
         if refine and p.refine_share == "credit" and p.refine_fraction > 0 and n > 1:
             n_refine = max(1, n_refine)  # one at least, to keep judging the local search
-        n_drift = min(p.drift, n - n_refine - 1) if self.drift_from is not None else 0
-        n_model = n - n_refine - max(n_drift, 0)
+        n_drift = max(0, min(p.drift, n - n_refine - 1)) if self.drift_from is not None else 0
+        n_model = n - n_refine - n_drift
         n_cross = (
             int(n_model * p.crossover_fraction) // 2 * 2 if p.crossover and n_model >= 2 else 0
         )
