@@ -586,6 +586,36 @@ def test_drift_candidates_carry_the_best_on_along_its_last_move() -> None:
             RCNMPConfig(drift_candidates=bad)
 
 
+def test_momentum_shifts_samples_along_the_best_s_last_move_by_a_two_point_step() -> None:
+    opt = _told(generations=3, momentum_share=0.5)
+    assert opt.drift_from is not None
+    best = opt.buffer.trajectories[opt.buffer.best_index()].copy()
+    move = best - opt.drift_from
+    state = opt.state_dict()
+
+    def asked(step: float) -> list[Any]:
+        clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **state["config"])
+        clone.load_state_dict(state)
+        clone.momentum_step = step
+        return clone.ask()
+
+    shifted, still = asked(2.0), asked(0.0)  # the same draws, shifted by 2 moves and by none
+    assert [c.origin for c in shifted[:4]] == ["shifted+mutation"] * 3 + ["sample+mutation"]
+    for a, b in zip(shifted, still, strict=True):
+        k = 2.0 if a.origin.startswith("shifted") else 0.0
+        np.testing.assert_allclose(a.trajectory - b.trajectory, k * move, atol=1e-12)
+    # Doubled when the best shifted sample beats the best unshifted one, halved when not.
+    before = opt.momentum_step
+    cands = opt.ask()
+    opt.tell(cands, [1.0 if c.origin.startswith("shifted") else 0.0 for c in cands])
+    assert opt.momentum_step == 2.0 * before
+    cands = opt.ask()
+    opt.tell(cands, [0.0 if c.origin.startswith("shifted") else 1.0 for c in cands])
+    assert opt.momentum_step == before == opt.state_dict()["algo"]["momentum_step"]
+    with pytest.raises(ValueError, match="momentum_share"):
+        RCNMPConfig(momentum_share=1.5)
+
+
 def test_new_state_round_trips_exactly() -> None:
     opt = _told(generations=3, mutation_adaptation="one_fifth", mutation_shape="learned")
     state = opt.state_dict()

@@ -187,6 +187,7 @@ class PopulationSettings(SettingsGroup):
         "elite_scale": "elite_latent_scale",
         "elite_adaptation": "elite_latent_adaptation",
         "drift": "drift_candidates",
+        "momentum": "momentum_share",
     }
 
     latents: Literal["prior", "posterior", "elite", "elite_gaussian"] = "elite"
@@ -217,10 +218,13 @@ class PopulationSettings(SettingsGroup):
     """The local search's share: refine_fraction, or moved by how often it makes the best."""
     drift: int = 0
     """Candidates a generation that carry the best on along its last move (0: none)."""
+    momentum: float = 0.0
+    """Share of the decoded samples shifted along the best's last move, two-point adapted."""
 
     def __post_init__(self) -> None:
         check_choice(self, "latents", LATENT_SAMPLERS)
         check_int(self, "drift", 0)
+        check_fraction(self, "momentum")
         check_number(self, "elite_scale")
         check_choice(self, "elite_adaptation", ("fixed", "step_size"))
         check_number(self, "prior_variance_max", positive=True)

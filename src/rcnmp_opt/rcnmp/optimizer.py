@@ -61,6 +61,8 @@ DRIFT_ORIGIN = "best+drift"
 """The origin of the candidates carrying the best on along its last move (``drift_candidates``)."""
 DRIFT_STEPS = (0.125, 8.0)
 """The range of the drift's multiplier of the best's last move (halved or doubled a generation)."""
+SHIFTED_ORIGIN = "shifted"
+"""The origin of the decoded samples shifted along the best's last move (``momentum_share``)."""
 
 FLUSH_EVERY: int | None = 50
 """Adam steps between two :func:`flush_tiny_moments` calls of a training (None: never, which
@@ -207,6 +209,8 @@ class RCNMPOptimizer(BaseOptimizer):
         """Multiplier of the best's last move that the drift candidates centre on."""
         self.drift_from: np.ndarray | None = None
         """The best trajectory before the best last improved, (T, d); None before that."""
+        self.momentum_step = 1.0
+        """Multiplier of the best's last move that ``momentum_share`` shifts samples by."""
         self.succeeded = False
         """Whether a told rollout's info reported ``success`` (``refine_start="success"``)."""
         self.trained_steps = 0
@@ -251,8 +255,14 @@ class RCNMPOptimizer(BaseOptimizer):
             z = self.sample_latents(n_model, self.torch_rng)  # 1. latents
             samples = self.decode(z[:n_sample])  # 2. decoded at the best reward
             children = self._crossover(z[n_sample:])  # 3. crossover
+        moved = self.drift_from
+        n_shift = round(n_sample * p.momentum) if moved is not None else 0
+        if n_shift and moved is not None:  # the first samples shifted along the best's last move
+            best = self.buffer.trajectories[self.buffer.best_index()]
+            samples[:n_shift] += self.momentum_step * (best - moved)
         trajs = np.concatenate([samples, children])
-        origins = ["sample"] * n_sample + ["crossover"] * n_cross
+        origins = [SHIFTED_ORIGIN] * n_shift + ["sample"] * (n_sample - n_shift)
+        origins += ["crossover"] * n_cross
         if c.mutation.enabled:  # 4. mutation
             sigma = np.full(len(trajs), self.current_mutation_scale())
             sigma[n_sample:] *= c.mutation.crossover_scale
@@ -454,6 +464,11 @@ class RCNMPOptimizer(BaseOptimizer):
         if best is not None and drift:  # the drift's multiplier: doubled when it beat the best
             factor = 2.0 if max(drift) > best else 0.5
             self.drift_step = float(np.clip(self.drift_step * factor, *DRIFT_STEPS))
+        shifted = [e.reward for e in batch if e.candidate.origin.startswith(SHIFTED_ORIGIN)]
+        unshifted = [e.reward for e in batch if e.candidate.origin.startswith("sample")]
+        if shifted and unshifted:  # two-point: doubled when a shifted sample beat the others
+            factor = 2.0 if max(shifted) > max(unshifted) else 0.5
+            self.momentum_step = float(np.clip(self.momentum_step * factor, *DRIFT_STEPS))
         if reference is not None:  # the knots' shape learns from the model's successful steps
             told = [e for e in batch if _from_model(e) and not e.failed]
             told.sort(key=lambda e: -e.reward)
@@ -574,6 +589,7 @@ class RCNMPOptimizer(BaseOptimizer):
             "succeeded": self.succeeded,
             "refine_share": self.refine_share,
             "drift_step": self.drift_step,
+            "momentum_step": self.momentum_step,
             "drift_from": self.drift_from,
         }
 
@@ -609,6 +625,7 @@ class RCNMPOptimizer(BaseOptimizer):
         self.succeeded = bool(state.get("succeeded", False))
         self.refine_share = float(state.get("refine_share", self.config.population.refine_fraction))
         self.drift_step = float(state.get("drift_step", 1.0))
+        self.momentum_step = float(state.get("momentum_step", 1.0))
         drift_from = state.get("drift_from")
         if drift_from is not None:
             drift_from = np.asarray(drift_from, np.float64)
