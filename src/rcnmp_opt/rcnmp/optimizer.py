@@ -255,11 +255,10 @@ class RCNMPOptimizer(BaseOptimizer):
             z = self.sample_latents(n_model, self.torch_rng)  # 1. latents
             samples = self.decode(z[:n_sample])  # 2. decoded at the best reward
             children = self._crossover(z[n_sample:])  # 3. crossover
-        moved = self.drift_from
-        n_shift = round(n_sample * p.momentum) if moved is not None else 0
-        if n_shift and moved is not None:  # the first samples shifted along the best's last move
-            best = self.buffer.trajectories[self.buffer.best_index()]
-            samples[:n_shift] += self.momentum_step * (best - moved)
+        move = self._best_move()
+        n_shift = round(n_sample * p.momentum) if move is not None else 0
+        if n_shift and move is not None:  # the first samples shifted along the best's last move
+            samples[:n_shift] += self.momentum_step * move
         trajs = np.concatenate([samples, children])
         origins = [SHIFTED_ORIGIN] * n_shift + ["sample"] * (n_sample - n_shift)
         origins += ["crossover"] * n_cross
@@ -279,21 +278,23 @@ class RCNMPOptimizer(BaseOptimizer):
             ids = range(first, first + n_refine)
             trajs = np.concatenate([trajs, self.refinement.propose(self, n_refine, ids)])
             origins += [REFINE_ORIGIN] * n_refine
-        if n_drift > 0:  # the best carried on along its last move
-            trajs = np.concatenate([trajs, self._drift(n_drift)])
+        if n_drift > 0 and move is not None:  # the best carried on along its last move
+            best = self.buffer.trajectories[self.buffer.best_index()]
+            k = self.drift_step * 2.0 ** (np.arange(n_drift) - (n_drift - 1) / 2)
+            trajs = np.concatenate([trajs, best + k[:, None, None] * move])
             origins += [DRIFT_ORIGIN] * n_drift
         return [Proposal(t, o) for t, o in zip(trajs, origins, strict=True)]
 
-    def _drift(self, n: int) -> np.ndarray:
-        """``n`` trajectories (n, T, d) ``best + k * (best - drift_from)`` (``ask`` keeps them in
-        the action box), with ``k`` on a ladder of factors of 2 centred on :attr:`drift_step` in
-        log scale (one candidate: ``k = drift_step``): a line search along the best's last move,
-        as the mean of CMA-ES moves along the selection's."""
-        assert self.drift_from is not None
-        best = self.buffer.trajectories[self.buffer.best_index()]
-        k = self.drift_step * 2.0 ** (np.arange(n) - (n - 1) / 2)
-        moved: np.ndarray = best + k[:, None, None] * (best - self.drift_from)
-        return moved
+    def _best_move(self) -> np.ndarray | None:
+        """The buffer's best trajectory minus the best before it, (T, d): the move that
+        ``drift_candidates`` carry on (``best + k * move``, ``k`` on a ladder of factors of 2
+        centred on :attr:`drift_step` in log scale) and ``momentum_share`` shifts samples by
+        (:attr:`momentum_step` moves), as the mean of CMA-ES moves along its selection's; None
+        before the best has moved."""
+        if self.drift_from is None:
+            return None
+        move: np.ndarray = self.buffer.trajectories[self.buffer.best_index()] - self.drift_from
+        return move
 
     def _initial_population(self, n: int) -> list[Proposal]:
         """The initial trajectories, then noisy variants of them (smoother and wider than later
@@ -462,13 +463,12 @@ class RCNMPOptimizer(BaseOptimizer):
         if threshold is not None and model:  # 7. adapt (failed rollouts are -inf: no success)
             self.step_size.adapt(np.array(model), float(threshold), draws)
         if best is not None and drift:  # the drift's multiplier: doubled when it beat the best
-            factor = 2.0 if max(drift) > best else 0.5
-            self.drift_step = float(np.clip(self.drift_step * factor, *DRIFT_STEPS))
+            self.drift_step = _doubled_or_halved(self.drift_step, max(drift) > best)
         shifted = [e.reward for e in batch if e.candidate.origin.startswith(SHIFTED_ORIGIN)]
         unshifted = [e.reward for e in batch if e.candidate.origin.startswith("sample")]
         if shifted and unshifted:  # two-point: doubled when a shifted sample beat the others
-            factor = 2.0 if max(shifted) > max(unshifted) else 0.5
-            self.momentum_step = float(np.clip(self.momentum_step * factor, *DRIFT_STEPS))
+            won = max(shifted) > max(unshifted)
+            self.momentum_step = _doubled_or_halved(self.momentum_step, won)
         if reference is not None:  # the knots' shape learns from the model's successful steps
             told = [e for e in batch if _from_model(e) and not e.failed]
             told.sort(key=lambda e: -e.reward)
@@ -634,6 +634,12 @@ class RCNMPOptimizer(BaseOptimizer):
                     f"drift_from must have shape {(self.horizon, self.dim)}, got {drift_from.shape}"
                 )
         self.drift_from = drift_from
+
+
+def _doubled_or_halved(step: float, won: bool) -> float:
+    """A multiplier of the best's last move after a generation: doubled when its candidates won,
+    halved when not, kept in :data:`DRIFT_STEPS`."""
+    return float(np.clip(step * (2.0 if won else 0.5), *DRIFT_STEPS))
 
 
 def _from_model(e: Evaluation) -> bool:
