@@ -1,5 +1,5 @@
 """Which first-population noise scale makes the best variants? (the measurement behind
-``first-scale.patch``; docs/method.md, "Three prototypes, not kept").
+``first-scale.patch``; docs/method.md, "Four prototypes, not kept").
 
 For each instance (reset seed) of a task family, 20 noisy variants of the initial trajectory at
 each of 7 scales, 0.15 times 2 ** (-1.5 .. 1.5) (4 noise knots, as the defaults' first
