@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 
 import rcnmp_opt  # noqa: F401  (registers the environments)
-from rcnmp_opt import RCNMPOptimizer
+from rcnmp_opt import RCNMPOptimizer, rollout
 
 SCALES = 0.15 * 2.0 ** np.linspace(-1.5, 1.5, 7)
 PER_SCALE = 20
@@ -29,11 +29,7 @@ def _score(env: gym.Env, trajectories: np.ndarray, seed: int) -> np.ndarray:
     task = env.unwrapped
     if hasattr(task, "score"):  # the package's own tasks score a population at once
         return np.asarray(task.score(trajectories)[0])
-    rewards = []
-    for x in trajectories:  # OpenLoop: one rollout each, on the instance of this seed
-        env.reset(seed=seed)
-        rewards.append(float(env.step(x)[1]))
-    return np.array(rewards)
+    return np.array([rollout(env, x, seed=seed).reward for x in trajectories])
 
 
 def main() -> None:
@@ -42,10 +38,10 @@ def main() -> None:
     for seed in seeds:
         env = gym.make(env_id)
         opt = RCNMPOptimizer.from_env(env, seed=seed)
-        init = opt.initial_trajectories[0]
+        init, knots = opt.initial_trajectories[0], opt.config.mutation.initial_knots
         rewards = np.array(
             [
-                _score(env, np.clip(init + opt.noise(PER_SCALE, s, 4), opt.low, opt.high), seed)
+                _score(env, np.clip(init + opt.noise(PER_SCALE, s, knots), opt.low, opt.high), seed)
                 for s in SCALES
             ]
         )  # (scales, variants)
