@@ -83,8 +83,10 @@ class BottleSlalom2DEnv(EpisodicTrajectoryEnv):
     ``gates``, the list of this episode's gates, each ``(k, 2)``; ``gate_shifts``
     ``(n_gates,)``. ``step`` info: ``executed`` ``(T, 2)``, ``n_bottles_down``,
     ``gate_crossings`` ``(n_gates,)`` (ints), ``gates_passed`` ``(n_gates,)`` (bools),
-    ``n_gates_missed``, ``length``, ``success``, ``reward_bottles``, ``reward_gates``,
-    ``reward_length``, ``clipped``. :meth:`score` computes the same for a whole population.
+    ``subgoals`` ``(n_gates,)`` (bools: each gate passed with none of its bottles down; all
+    true exactly when ``success``), ``n_gates_missed``, ``length``, ``success``,
+    ``reward_bottles``, ``reward_gates``, ``reward_length``, ``clipped``. :meth:`score` computes
+    the same for a whole population.
 
     >>> env = BottleSlalom2DEnv()
     >>> _, info = env.reset(seed=0)
@@ -190,11 +192,14 @@ class BottleSlalom2DEnv(EpisodicTrajectoryEnv):
         if clipped_refs.ndim == 2:
             clipped_refs, clipped = clipped_refs[None], clipped[None]
         executed = self.controller.execute(clipped_refs, start=self.start, goal=self.goal)
-        n_down = discs_hit(executed, np.vstack(self.gates), self.radius).sum(axis=-1)
+        hit = discs_hit(executed, np.vstack(self.gates), self.radius)  # (N, n_bottles)
+        n_down = hit.sum(axis=-1)
         crossings = np.stack(
             [gate_crossings(executed, g, self.radius) for g in self.gates], axis=-1
         )
         passed = crossings % 2 == 1
+        ends = np.cumsum([len(g) for g in self.gates])[:-1]
+        gate_hit = np.stack([h.any(axis=-1) for h in np.split(hit, ends, axis=-1)], axis=-1)
         missed = self.n_gates - passed.sum(axis=-1)
         length = path_length(executed)
         terms = {
@@ -208,6 +213,7 @@ class BottleSlalom2DEnv(EpisodicTrajectoryEnv):
             "n_bottles_down": n_down,
             "gate_crossings": crossings,
             "gates_passed": passed,
+            "subgoals": passed & ~gate_hit,
             "n_gates_missed": missed,
             "length": length,
             "success": (missed == 0) & (n_down == 0),

@@ -27,6 +27,7 @@ from rcnmp_opt.envs import (
     gate_crossings,
 )
 from rcnmp_opt.envs.arm_via_points import forward_kinematics
+from rcnmp_opt.envs.geometry import discs_hit
 
 NEW_IDS = [
     "rcnmp/ArmViaPoints-v0",
@@ -198,11 +199,13 @@ def test_slalom_straight_line_fails_and_slaloms_succeed_in_several_modes(seed: i
     assert round(reward, 2) == -12.15
     assert out["n_bottles_down"] == 2 and out["gates_passed"].tolist() == [False, True, False]
     assert out["n_gates_missed"] == 2 and out["success"] is False
+    assert out["subgoals"].tolist() == [False, True, False]  # the middle gate, passed cleanly
     lengths = []
     for gaps in [(0, 1, 0), (1, 1, 0), (0, 0, 0), (1, 2, 1)]:
         env.reset(seed=seed)
         _, reward, _, _, out = env.step(_slalom(env, info["gates"], gaps))
         assert out["success"], (gaps, out["n_bottles_down"], out["gate_crossings"])
+        assert out["subgoals"].all()
         assert reward == pytest.approx(out["reward_length"]) and reward > -0.2
         lengths.append(out["length"])
     assert max(lengths) - min(lengths) < 0.05  # modes of about equal length
@@ -389,3 +392,23 @@ def test_open_loop_refuses_what_it_cannot_drive() -> None:
         OpenLoop("Pendulum-v1", horizon=10, reset_seed=1.5)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="horizon"):
         OpenLoop("Pendulum-v1", horizon=1)
+
+
+def test_slalom_subgoals_are_the_gates_passed_without_one_of_their_bottles_down() -> None:
+    env = BottleSlalom2DEnv()
+    _, info = env.reset(seed=4)
+    rng = np.random.default_rng(0)
+    line = info["initial_trajectory"]
+    wiggle = np.sin(np.linspace(0, np.pi, line.shape[0]))[None, :, None]
+    refs = line + rng.normal(0.0, 0.15, (400, 1, 2)) * wiggle  # paths through gaps and bottles
+    _, out = env.score(refs)
+    sizes = [len(g) for g in env.gates]
+    down = np.split(
+        discs_hit(out["executed"], np.vstack(env.gates), env.radius), np.cumsum(sizes)[:-1], axis=1
+    )
+    expected = out["gates_passed"] & ~np.stack([d.any(axis=1) for d in down], axis=1)
+    np.testing.assert_array_equal(out["subgoals"], expected)
+    np.testing.assert_array_equal(out["subgoals"].all(axis=1), out["success"])
+    # the rollouts make every kind: passed cleanly, passed with a bottle of the gate down, missed
+    assert (out["subgoals"]).any() and (out["gates_passed"] & ~out["subgoals"]).any()
+    assert (~out["gates_passed"]).any()

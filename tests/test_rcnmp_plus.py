@@ -143,8 +143,10 @@ def test_paper_preset_still_covers_the_paper_iv_a_demonstrations() -> None:
     )[:, :, None]
     opt = RCNMPOptimizer(demos, seed=0, config=RCNMPConfig.paper(train_steps_first=3000))
     opt.tell(opt.ask(n=6), [0.0] * 6)
+    # 100 samples, not 20: with the paper's KL weight, 20 covered 0.76 of the range on an AMD
+    # EPYC and at least 0.8 on the machine this test was written on (float sums in another order)
     mid = np.clip(
-        opt.sample(20, variance=1.0)[:, 100, 0], demos[:, 100, 0].min(), demos[:, 100, 0].max()
+        opt.sample(100, variance=1.0)[:, 100, 0], demos[:, 100, 0].min(), demos[:, 100, 0].max()
     )
     assert (mid.max() - mid.min()) / np.ptp(demos[:, 100, 0]) >= 0.8
 
@@ -996,3 +998,86 @@ def test_the_credited_local_search_share_follows_where_the_generations_best_come
     assert fixed.refine_share == 0.25
     with pytest.raises(ValueError, match="refine_share"):
         RCNMPConfig(refine_share="greedy")
+
+
+def _subgoal_run(blends: int, with_subgoals: bool = True) -> tuple[RCNMPOptimizer, list]:
+    """One generation told on a cheap 1-D objective with two sub-goals: the best rollout reaches
+    the first, the three worst the second, the rest neither. Returns the optimizer and the told
+    (candidate, reward, info)."""
+    opt = RCNMPOptimizer(
+        np.zeros((T, 1)), seed=3, population_size=12, train_steps=5, train_steps_first=5,
+        subgoal_blends=blends, **TINY,
+    )  # fmt: skip
+    target = np.sin(np.linspace(0, 3, T))[:, None]
+    cands = opt.ask()
+    rewards = [-float(np.abs(c.trajectory - target).mean()) for c in cands]
+    order = np.argsort(rewards)
+    hits = {int(order[-1]): [True, False], **{int(i): [False, True] for i in order[:3]}}
+    infos = [
+        {"subgoals": np.array(hits.get(i, [False, False]))} if with_subgoals else {}
+        for i in range(len(cands))
+    ]
+    opt.tell(cands, rewards, infos)
+    return opt, list(zip(cands, rewards, infos, strict=True))
+
+
+def _blended(a: np.ndarray, b: np.ndarray, x: np.ndarray, rising: bool) -> bool:
+    """Whether ``x = a + w(t) (b - a)`` with one weight per time point in [0, 1], rising (or
+    falling) over time by more than 0.3."""
+    diff = b - a
+    on = np.abs(diff[:, 0]) > 1e-6
+    if not np.allclose(x[~on], a[~on]):
+        return False
+    w = (x - a)[on, 0] / diff[on, 0]
+    steps = np.diff(w) if rising else -np.diff(w)
+    return bool(np.all((w > -1e-9) & (w < 1 + 1e-9)) and np.all(steps > -1e-9)) and bool(
+        np.ptp(w) > 0.3
+    )
+
+
+def test_subgoal_blends_join_the_best_to_a_rollout_reaching_a_subgoal_it_misses() -> None:
+    opt, told = _subgoal_run(blends=3)
+    best = opt.buffer.trajectories[opt.buffer.best_index()]
+    assert opt.best_subgoals is not None and opt.best_subgoals.tolist() == [True, False]
+    assert opt.subgoal_partners is not None
+    partners = [t for _, t in opt.subgoal_partners[1]]
+    reaching = [c for c, _, i in told if i["subgoals"][1]]
+    assert 1 <= len(partners) == min(5, len(reaching))  # the best few that reached it
+    cands = opt.ask()
+    blends = [c for c in cands if c.origin == "best+subgoal"]
+    assert len(cands) == 12 and cands[-3:] == blends
+    for k, c in enumerate(blends):  # best -> partner in time, then its mirror, partner -> best
+        assert any(_blended(best, other, c.trajectory, rising=k % 2 == 0) for other in partners)
+    # The blends' rewards move neither the model's step size nor its success rate.
+    sigma = opt.step_size.sigma
+    opt.tell(cands, [1e6 if c.origin == "best+subgoal" else -1e6 for c in cands])
+    assert opt.step_size.success_rate == 0.0 and opt.step_size.sigma < sigma
+
+
+def test_subgoal_blends_change_nothing_without_subgoals_or_once_all_are_reached() -> None:
+    plain, _ = _subgoal_run(blends=0, with_subgoals=False)
+    opt, _ = _subgoal_run(blends=4, with_subgoals=False)
+    assert opt.subgoal_partners is None
+    for a, b in zip(plain.ask(), opt.ask(), strict=True):
+        assert a.origin == b.origin
+        np.testing.assert_array_equal(a.trajectory, b.trajectory)
+    reached, _ = _subgoal_run(blends=4)
+    reached.best_subgoals = np.array([True, True])
+    assert all(c.origin != "best+subgoal" for c in reached.ask())
+
+
+def test_subgoal_blends_survive_a_checkpoint_and_refuse_a_changing_count() -> None:
+    opt, _ = _subgoal_run(blends=2)
+    clone = RCNMPOptimizer(np.zeros((T, 1)), seed=9, **opt.state_dict()["config"])
+    clone.load_state_dict(opt.state_dict())
+    assert clone.best_subgoals is not None and opt.best_subgoals is not None
+    assert clone.best_subgoals.tolist() == opt.best_subgoals.tolist()
+    assert clone.best_told == opt.best_told
+    for a, b in zip(opt.ask(), clone.ask(), strict=True):
+        np.testing.assert_array_equal(a.trajectory, b.trajectory)
+    cands = opt.ask()
+    with pytest.raises(ValueError, match="same number of sub-goals"):
+        opt.tell(cands, [0.0] * len(cands), [{"subgoals": np.ones(3, bool)}] * len(cands))
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="subgoal_blends"):
+            RCNMPConfig(subgoal_blends=bad)

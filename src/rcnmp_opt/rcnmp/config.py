@@ -220,10 +220,13 @@ class PopulationSettings(SettingsGroup):
     """Candidates a generation that carry the best on along its last move (0: none)."""
     momentum: float = 0.0
     """Share of the decoded samples shifted along the best's last move, two-point adapted."""
+    subgoal_blends: int = 4
+    """Candidates a generation blending the best with rollouts reaching a sub-goal it misses."""
 
     def __post_init__(self) -> None:
         check_choice(self, "latents", LATENT_SAMPLERS)
         check_int(self, "drift", 0)
+        check_int(self, "subgoal_blends", 0)
         check_fraction(self, "momentum")
         check_number(self, "elite_scale")
         check_choice(self, "elite_adaptation", ("fixed", "step_size"))
@@ -498,6 +501,7 @@ _PAPER: dict[str, Any] = dict(
     replay_keep_best=1,
     replay_keep_random=2,
     replay_keep_elite=0,
+    subgoal_blends=0,
     **_NO_LOCAL_SEARCH,
 )
 """The published method's settings that RC-NMP+ changes (paper, bottle column)."""
@@ -540,6 +544,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "train_stop_tolerance": None,
         "mutation_adaptation_rate": 1.0,  # the log-step these settings were judged with
         "mutation_shape": "isotropic",  # the noise these settings were judged with
+        "subgoal_blends": 0,  # judged without (ViaPoints reports no sub-goals either)
         **_NO_LOCAL_SEARCH,
     },
     "via_points_paper": {**_PAPER, **_VIA_POINTS},

@@ -10,6 +10,10 @@ changes):
     4. mutate: smoothed Gaussian noise in task space on every candidate;
     5. clip to the action box (done by the base class).
 
+    Beside the model's candidates: a local search around the best (from the first success), and
+    blends of the best with rollouts that reached a sub-goal it misses (tasks that report
+    ``info["subgoals"]``; ``population.subgoal_blends``).
+
 ``tell`` (:meth:`RCNMPOptimizer._update`), once the generation is complete
     6. buffer: the scored trajectories enter the replay buffer under its retention policy;
     7. adapt: the mutation's step size learns from the generation's success;
@@ -53,7 +57,7 @@ from rcnmp_opt.rcnmp.strategies import (
     unit_scale,
 )
 
-__all__ = ["DRIFT_ORIGIN", "REFINE_ORIGIN", "RCNMPConfig", "RCNMPOptimizer"]
+__all__ = ["BLEND_ORIGIN", "DRIFT_ORIGIN", "REFINE_ORIGIN", "RCNMPConfig", "RCNMPOptimizer"]
 
 REFINE_ORIGIN = "best+mutation"
 """The origin of the refinement candidates (``population.refine_fraction``)."""
@@ -61,6 +65,12 @@ DRIFT_ORIGIN = "best+drift"
 """The origin of the candidates carrying the best on along its last move (``drift_candidates``)."""
 DRIFT_STEPS = (0.125, 8.0)
 """The range of the drift's multiplier of the best's last move (halved or doubled a generation)."""
+BLEND_ORIGIN = "best+subgoal"
+"""The origin of the blends of the best with a rollout reaching a sub-goal it misses."""
+SUBGOAL_PARTNERS = 5
+"""Rollouts kept per sub-goal as blend partners: the best-rewarded that reached it."""
+BLEND_WIDTH = 0.05
+"""The time scale of a blend's sigmoid, a share of the horizon."""
 SHIFTED_ORIGIN = "shifted"
 """The origin of the decoded samples shifted along the best's last move (``momentum_share``)."""
 
@@ -211,6 +221,13 @@ class RCNMPOptimizer(BaseOptimizer):
         """The best trajectory before the best last improved, (T, d); None before that."""
         self.momentum_step = 1.0
         """Multiplier of the best's last move that ``momentum_share`` shifts samples by."""
+        self.subgoal_partners: list[list[tuple[float, np.ndarray]]] | None = None
+        """Per sub-goal (an env's ``info["subgoals"]``), the best rollouts reaching it, (reward,
+        trajectory), best first; None before any told info had sub-goals."""
+        self.best_subgoals: np.ndarray | None = None
+        """The sub-goals the best told rollout reached, bools (k,); None before any."""
+        self.best_told = -math.inf
+        """The best reward of a told rollout with sub-goals."""
         self.succeeded = False
         """Whether a told rollout's info reported ``success`` (``refine_start="success"``)."""
         self.trained_steps = 0
@@ -246,7 +263,9 @@ class RCNMPOptimizer(BaseOptimizer):
         if refine and p.refine_share == "credit" and p.refine_fraction > 0 and n > 1:
             n_refine = max(1, n_refine)  # one at least, to keep judging the local search
         n_drift = max(0, min(p.drift, n - n_refine - 1)) if self.drift_from is not None else 0
-        n_model = n - n_refine - n_drift
+        missed = self._missed_subgoals()
+        n_blend = max(0, min(p.subgoal_blends, n - n_refine - n_drift - 1)) if missed else 0
+        n_model = n - n_refine - n_drift - n_blend
         n_cross = (
             int(n_model * p.crossover_fraction) // 2 * 2 if p.crossover and n_model >= 2 else 0
         )
@@ -283,7 +302,58 @@ class RCNMPOptimizer(BaseOptimizer):
             k = self.drift_step * 2.0 ** (np.arange(n_drift) - (n_drift - 1) / 2)
             trajs = np.concatenate([trajs, best + k[:, None, None] * move])
             origins += [DRIFT_ORIGIN] * n_drift
+        if n_blend:
+            trajs = np.concatenate([trajs, self._subgoal_blends(n_blend, missed)])
+            origins += [BLEND_ORIGIN] * n_blend
         return [Proposal(t, o) for t, o in zip(trajs, origins, strict=True)]
+
+    def _missed_subgoals(self) -> list[int]:
+        """The sub-goals the best told rollout misses that some rollout reached."""
+        if self.best_subgoals is None or self.subgoal_partners is None:
+            return []
+        return [
+            j for j, hit in enumerate(self.best_subgoals) if not hit and self.subgoal_partners[j]
+        ]
+
+    def _subgoal_blends(self, n: int, missed: list[int]) -> np.ndarray:
+        """``n`` trajectories (n, T, d), in pairs: the buffer's best blended in time into a
+        rollout that reached a sub-goal it misses (one picked at random among ``missed``, its
+        partner among the best that reached it), and the mirror blend, each through a sigmoid
+        of width :data:`BLEND_WIDTH` of the horizon centred on a random time."""
+        assert self.subgoal_partners is not None
+        best = self.buffer.trajectories[self.buffer.best_index()]
+        T = self.horizon
+        out = []
+        for _ in range((n + 1) // 2):
+            partners = self.subgoal_partners[missed[self.rng.integers(len(missed))]]
+            other = partners[self.rng.integers(len(partners))][1]
+            cut = self.rng.uniform(0.05, 0.95) * T
+            w = 1.0 / (1.0 + np.exp(-(np.arange(T) - cut) / (BLEND_WIDTH * T)))[:, None]
+            out += [best * (1.0 - w) + other * w, other * (1.0 - w) + best * w]
+        return np.stack(out[:n])
+
+    def _learn_subgoals(self, batch: list[Evaluation]) -> None:
+        """Keep, per sub-goal of the told infos (``info["subgoals"]``: bools, one per sub-goal,
+        the same number every rollout), the best rollouts that reached it, and the sub-goals of
+        the best told rollout."""
+        for e in batch:
+            if e.failed or not e.info or e.info.get("subgoals") is None:
+                continue
+            hit = np.asarray(e.info["subgoals"]).astype(bool).ravel()
+            if self.subgoal_partners is None:
+                self.subgoal_partners = [[] for _ in hit]
+            if len(hit) != len(self.subgoal_partners):
+                raise ValueError(
+                    f"info['subgoals'] must hold the same number of sub-goals every rollout: "
+                    f"{len(self.subgoal_partners)} before, {len(hit)} now"
+                )
+            if e.reward > self.best_told:
+                self.best_told, self.best_subgoals = float(e.reward), hit
+            for j in np.flatnonzero(hit):
+                kept = self.subgoal_partners[j]
+                kept.append((float(e.reward), e.candidate.trajectory.copy()))
+                kept.sort(key=lambda x: -x[0])
+                del kept[SUBGOAL_PARTNERS:]
 
     def _best_move(self) -> np.ndarray | None:
         """The buffer's best trajectory minus the best before it, (T, d): the move that
@@ -449,6 +519,7 @@ class RCNMPOptimizer(BaseOptimizer):
         best = float(self.buffer.rewards.max()) if len(self.buffer) else None
         reference = self.buffer.trajectories[self.buffer.best_index()] if len(self.buffer) else None
         self._store(batch)  # 6. buffer
+        self._learn_subgoals(batch)
         improved = best is None or self.buffer.rewards.max() > best
         self.stalled = 0 if improved else self.stalled + 1
         self.succeeded = self.succeeded or any(
@@ -591,6 +662,24 @@ class RCNMPOptimizer(BaseOptimizer):
             "drift_step": self.drift_step,
             "momentum_step": self.momentum_step,
             "drift_from": self.drift_from,
+            **self._subgoal_state(),
+        }
+
+    def _subgoal_state(self) -> dict[str, Any]:
+        if self.subgoal_partners is None:
+            return {"subgoal_partners": None}
+        shape = (0, self.horizon, self.dim)
+        partners = [
+            {
+                "rewards": [r for r, _ in kept],
+                "trajectories": np.stack([t for _, t in kept]) if kept else np.zeros(shape),
+            }
+            for kept in self.subgoal_partners
+        ]
+        return {
+            "subgoal_partners": partners,
+            "best_subgoals": self.best_subgoals,
+            "best_told": None if math.isinf(self.best_told) else self.best_told,
         }
 
     def _load_algo_state(self, state: dict[str, Any]) -> None:
@@ -634,6 +723,27 @@ class RCNMPOptimizer(BaseOptimizer):
                     f"drift_from must have shape {(self.horizon, self.dim)}, got {drift_from.shape}"
                 )
         self.drift_from = drift_from
+        self._load_subgoals(state)
+
+    def _load_subgoals(self, state: dict[str, Any]) -> None:
+        """The sub-goals' partners and the best's sub-goals of a state (none in older states)."""
+        saved = state.get("subgoal_partners")
+        partners: list[list[tuple[float, np.ndarray]]] | None = None
+        if saved is not None:
+            partners = []
+            for kept in saved:
+                rewards = [float(r) for r in kept["rewards"]]
+                trajs = np.asarray(kept["trajectories"], np.float64)
+                if trajs.shape != (len(rewards), self.horizon, self.dim):
+                    raise ValueError(
+                        "subgoal_partners' trajectories must have shape "
+                        f"{(len(rewards), self.horizon, self.dim)}, got {trajs.shape}"
+                    )
+                partners.append(list(zip(rewards, trajs, strict=True)))
+        best, told = state.get("best_subgoals"), state.get("best_told")
+        self.subgoal_partners = partners
+        self.best_subgoals = None if best is None else np.asarray(best, bool).ravel()
+        self.best_told = -math.inf if told is None else float(told)
 
 
 def _doubled_or_halved(step: float, won: bool) -> float:
@@ -644,7 +754,7 @@ def _doubled_or_halved(step: float, won: bool) -> float:
 
 def _from_model(e: Evaluation) -> bool:
     """Whether a told candidate came from the model (not the local search or the drift)."""
-    return e.candidate.origin not in (REFINE_ORIGIN, DRIFT_ORIGIN)
+    return e.candidate.origin not in (REFINE_ORIGIN, DRIFT_ORIGIN, BLEND_ORIGIN)
 
 
 NOISE_TO_BOX = (0.005, 0.5)
