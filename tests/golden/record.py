@@ -8,7 +8,11 @@ elite-scaled noise knots: only the ``rcnmp-default`` case changed each time). Ea
 optimizer made with ``from_env`` on a registered task with a fixed seed, three ask/tell
 generations with the task's own rewards.
 Stored per case and generation: the SHA-256 of the candidates' float64 bytes (bit-identity) and
-every 10th time point of every candidate (to show how far apart they are when the hash differs).
+every 10th time point of every candidate (to show how far apart they are when the hash differs);
+and the recording machine (:func:`machine`): bit-identity holds only on the same CPU and
+libraries, since another CPU sums floats in another order and a trained network amplifies that
+(re-recorded on 2026-12-17 on an AMD EPYC, where the data of an earlier machine differed by up to
+1e-13 for the numpy methods and up to 0.09 after a training).
 
     .venv/bin/python tests/golden/record.py     # writes tests/golden/candidates.npz
 """
@@ -16,6 +20,7 @@ every 10th time point of every candidate (to show how far apart they are when th
 from __future__ import annotations
 
 import hashlib
+import platform
 import sys
 from pathlib import Path
 from typing import Any
@@ -84,12 +89,37 @@ def generations(env_id: str, algo: str, env_kwargs: dict[str, Any], kw: dict[str
         env.close()
 
 
+SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile")
+"""CPU features that decide which float kernels numpy and torch run."""
+
+
+def machine() -> str:
+    """What decides the candidates' last bits: the CPU model and features, numpy and torch."""
+    from importlib import metadata
+
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name":
+                    model = value.strip()
+                elif key.strip() == "flags":
+                    flags = set(value.split())
+                    break
+    except OSError:
+        pass
+    simd = ",".join(flag for flag in SIMD_FLAGS if flag in flags)
+    versions = " ".join(f"{pkg} {metadata.version(pkg)}" for pkg in ("numpy", "torch"))
+    return f"{model} [{simd}] {versions}"
+
+
 def digest(trajs: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(trajs, dtype=np.float64).tobytes()).hexdigest()
 
 
 def main() -> int:
-    arrays: dict[str, np.ndarray] = {}
+    arrays: dict[str, np.ndarray] = {"machine": np.array(machine())}
     for name, case in cases().items():
         for g, trajs in enumerate(generations(*case)):
             arrays[f"{name}/{g}/sha256"] = np.array(digest(trajs))
