@@ -21,6 +21,7 @@ import sys
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -174,10 +175,29 @@ def command_line(script: str | None = None, argv: Sequence[str] | None = None) -
     return shlex.join(["python", f"benchmarks/{script}", *args])
 
 
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; else what ``platform`` says, else "unknown")."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
 def machine_line() -> str:
-    """``Machine: <arch>, <n> CPUs, Python <version>``."""
+    """``Machine: <arch> (<CPU model>), <n> CPUs, Python <version>, torch <version>``: runs
+    that train a network give other numbers on another CPU or torch (floating-point sums in
+    another order), so a table says which it was made on."""
+    try:
+        torch = metadata.version("torch")
+    except metadata.PackageNotFoundError:
+        torch = "none"
     return (
-        f"Machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}"
+        f"Machine: {platform.machine()} ({cpu_model()}), {os.cpu_count()} CPUs, "
+        f"Python {platform.python_version()}, torch {torch}"
     )
 
 
