@@ -28,7 +28,14 @@ from typing import Any
 import numpy as np
 
 from rcnmp_opt.running.results import mean_curve, standard_error
-from rcnmp_opt.running.sweep import Job, JobResult, describe_failures, run_sweep
+from rcnmp_opt.running.sweep import (
+    Job,
+    JobResult,
+    cpu_model,
+    describe_failures,
+    machine_id,
+    run_sweep,
+)
 
 __all__ = [
     "Job",
@@ -101,8 +108,10 @@ def run_jobs(
 ) -> list[dict[str, Any]]:
     """Run (or reuse) every ``(key, job)`` through the sweep, ``parallel`` at a time; one row
     per job, in job order, with its ``key``, ``label``, ``seed``, ``env_kwargs``,
-    ``best_reward``, ``first_success``, ``seconds`` (the run's wall time), ``reused`` and
-    ``evaluations``. Prints ``describe(row)`` as each run finishes.
+    ``best_reward``, ``first_success``, ``seconds`` (the run's wall time), ``reused``,
+    ``machine`` (the machine that made it, :func:`~rcnmp_opt.running.sweep.machine_id`; None
+    when its ``job.json`` predates the record) and ``evaluations``. Prints ``describe(row)`` as
+    each run finishes, and for a reused run whether another machine made it.
 
     ``keep``: reuse a finished run of the same job even if the package's code changed.
     ``fresh_root``: delete this folder first (rerun everything). Raises ``SystemExit`` listing
@@ -123,6 +132,7 @@ def run_jobs(
             "first_success": r.first_success,
             "seconds": r.seconds,
             "reused": r.reused,
+            "machine": r.machine,
             "evaluations": r.evaluations,
         }
 
@@ -131,7 +141,11 @@ def run_jobs(
         if not r.ok:
             print(f"{head} {r.job.name}: FAILED ({r.error})", flush=True)
             return
-        tag = "reused" if r.reused else f"{r.seconds:.1f} s"
+        tag = f"{r.seconds:.1f} s"
+        if r.reused:
+            tag = "reused" + {None: ", made on an unrecorded machine", machine_id(): ""}.get(
+                r.machine, f", made on another machine: {r.machine}"
+            )
         print(f"{head} {describe(row(r))} ({tag})", flush=True)
 
     results = run_sweep(
@@ -175,16 +189,25 @@ def command_line(script: str | None = None, argv: Sequence[str] | None = None) -
     return shlex.join(["python", f"benchmarks/{script}", *args])
 
 
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``; else what ``platform`` says, else "unknown")."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.partition(":")[2].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+def made_elsewhere(rows: Iterable[Mapping[str, Any]]) -> str:
+    """A sentence saying how many of ``rows`` (:func:`run_jobs`'s) another machine made, or
+    one not recorded (before ``job.json`` named it), and which, as ``Of these 3 runs, 2 were
+    made on another machine or before runs recorded theirs: cpu X (1), unrecorded (1).``; ""
+    when this machine made all."""
+    rows = list(rows)
+    counts: dict[str, int] = {}
+    for row in rows:
+        made = row.get("machine")
+        if made != machine_id():
+            name = "unrecorded" if made is None else str(made)
+            counts[name] = counts.get(name, 0) + 1
+    if not counts:
+        return ""
+    listed = ", ".join(f"{name} ({n})" for name, n in sorted(counts.items()))
+    return (
+        f"Of these {len(rows)} runs, {sum(counts.values())} were made on another machine or "
+        f"before runs recorded theirs: {listed}."
+    )
 
 
 def machine_line() -> str:

@@ -54,11 +54,19 @@ from typing import Any
 
 import numpy as np
 import user_tasks
-from _common import Job, command_line, machine_line, names_in, run_jobs, standard_error
+from _common import (
+    Job,
+    command_line,
+    machine_line,
+    made_elsewhere,
+    names_in,
+    run_jobs,
+    standard_error,
+)
 from protocol import FAMILIES, _describe, _job, _tag, _verdict, action_range, resolve
 
 from rcnmp_opt.running.rundir import load_run
-from rcnmp_opt.running.sweep import code_version
+from rcnmp_opt.running.sweep import code_version, machine_id
 
 
 def parse_settings(items: Sequence[str]) -> dict[str, Any]:
@@ -216,7 +224,7 @@ def _cached_user_run(
         return None
     task, kind, seed, _ = item
     return {"key": f"user:{task}|{kind}", "seed": seed, "best_reward": kept["best_reward"],
-            "seconds": kept["seconds"]}  # fmt: skip
+            "seconds": kept["seconds"], "machine": kept.get("machine")}  # fmt: skip
 
 
 def user_runs(
@@ -248,12 +256,13 @@ def user_runs(
         for k, row in zip(todo, run_all(_user_run, [items[k] for k in todo]), strict=True):
             print(f"{row['key']} seed {row['seed']}: best {row['best_reward']:.4f} "
                   f"({row['seconds']:.1f} s)", flush=True)  # fmt: skip
-            rows[k] = row
+            rows[k] = row = {**row, "machine": machine_id()}
             if cache is not None:  # written as each finishes: a killed call loses only the rest
                 path = _user_cache_file(cache, items[k])
                 path.parent.mkdir(parents=True, exist_ok=True)
                 kept = {"settings": items[k][3], "best_reward": row["best_reward"],
-                        "seconds": row["seconds"], "code_version": code_version()}  # fmt: skip
+                        "seconds": row["seconds"], "code_version": code_version(),
+                        "machine": machine_id()}  # fmt: skip
                 path.write_text(json.dumps(kept, indent=1))
     return [
         {**row, "per_generation": float("nan"), "reused": k not in todo}
@@ -313,7 +322,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"# Candidate default `{name}` on the {where} split",
         "",
         f"`{command_line('candidate_defaults.py', argv)}`: {len(rows)} runs, "
-        f"{sum(not r['reused'] for r in rows)} run now, {wall / 60:.1f} min. {machine_line()}.",
+        f"{sum(not r['reused'] for r in rows)} run now, {wall / 60:.1f} min. {machine_line()}."
+        + (f" {made_elsewhere(rows)}" if made_elsewhere(rows) else ""),
         "",
         "RC-NMP+ with its defaults against the defaults with "
         + ", ".join(f"`{k}={v}`" for k, v in relative.items())

@@ -45,6 +45,7 @@ from _common import (
     command_line,
     figure,
     machine_line,
+    made_elsewhere,
     plot_band,
     run_jobs,
     save_png,
@@ -352,6 +353,8 @@ def markdown(
     run_time: float,
     results: Mapping[str, Sequence[Mapping[str, Any]]] | None = None,
 ) -> str:
+    runs = {r["out"]: r for rows in (results or {}).values() for r in rows if "out" in r}
+    elsewhere = made_elsewhere(runs.values())  # each run once (defaults may equal tuned)
     lines = [
         "# The benchmark protocol: test split, defaults and tuned settings",
         "",
@@ -364,7 +367,7 @@ def markdown(
         "rollouts to the first success over those; best reward at the budget, mean ± s.e. over "
         "the instances; first generation passing: the share of the first generation's "
         "rollouts with a success, averaged over the instances; optimizer share: the run's time "
-        "in ask and tell.",
+        "in ask and tell." + (f" {elsewhere}" if elsewhere else ""),
     ]
     lines += [
         "",

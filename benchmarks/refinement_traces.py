@@ -40,7 +40,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _common import command_line, figure, machine_line, names_in, run_jobs, save_png
+from _common import (
+    command_line,
+    figure,
+    machine_line,
+    made_elsewhere,
+    names_in,
+    run_jobs,
+    save_png,
+)
 from _common import standard_error as se_of
 from candidate_defaults import parse_settings
 from protocol import FAMILIES, _describe, _job, _tag, action_range, read_tuned, resolve
@@ -199,7 +207,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"# Refinement traces: RC-NMP+ ({label}) and CMA-ES (tuned) on the test split",
         "",
         f"`{command_line('refinement_traces.py', argv)}`: {len(rows)} runs, "
-        f"{sum(not r['reused'] for r in rows)} run now, {wall / 60:.1f} min. {machine_line()}.",
+        f"{sum(not r['reused'] for r in rows)} run now, {wall / 60:.1f} min. {machine_line()}."
+        + (f" {made_elsewhere(rows)}" if made_elsewhere(rows) else ""),
         "",
         "Mean ± standard error over the instances. Refinement: best reward at the budget minus "
         "at half of it. Step size in each method's own units, as a share of its first "

@@ -384,3 +384,29 @@ def test_the_ablation_takes_via_rows_from_an_earlier_call_and_names_what_is_miss
     assert table[1]["via_tasks"] == 3 and table[1]["via_minus_default"] == pytest.approx(0.0)
     text = ab.markdown(table, "python benchmarks/ablation.py", str(path))
     assert f"Via-point rows from an earlier call's `{path}` (not run again)." in text
+
+
+def test_summaries_say_how_many_reused_runs_another_machine_made(capsys, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    common = benchmark_script("_common")
+    from rcnmp_opt.running.sweep import machine_id
+
+    here = {"machine": machine_id()}
+    assert common.made_elsewhere([here, here]) == ""
+    text = common.made_elsewhere([here, {"machine": None}, {"machine": "cpu X"}, {}])
+    assert text == (
+        "Of these 4 runs, 3 were made on another machine or before runs recorded theirs: "
+        "cpu X (1), unrecorded (2)."
+    )
+    # run_jobs: the rows carry the machine, and a reused run's line says where it was made
+    from rcnmp_opt.running.sweep import Job
+
+    job = Job("rcnmp/BottlePassing2D-v0", "cmaes", 0, 40, str(tmp_path / "run"))
+    describe = lambda row: f"{row['label']} {row['seed']}"  # noqa: E731
+    (row,) = common.run_jobs([("k", job)], describe=describe)
+    assert row["machine"] == machine_id() and not row["reused"]
+    meta_path = tmp_path / "run" / "job.json"
+    meta_path.write_text(json.dumps({**json.loads(meta_path.read_text()), "machine": "cpu X"}))
+    capsys.readouterr()
+    (row,) = common.run_jobs([("k", job)], describe=describe)
+    assert row["reused"] and row["machine"] == "cpu X"
+    assert "(reused, made on another machine: cpu X)" in capsys.readouterr().out

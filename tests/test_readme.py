@@ -84,3 +84,19 @@ def test_every_readme_command_line_runs(tmp_path: Path, monkeypatch: pytest.Monk
     assert (tmp_path / "ur10.gif").stat().st_size > 0
     assert (tmp_path / "runs/cmp/summary.md").is_file()
     assert (tmp_path / "examples/runs/arm/best.npy").is_file()
+
+
+@pytest.mark.parametrize(
+    "name", ["README.md", *sorted(p.name for p in (ROOT / "docs").glob("*.md"))]
+)
+def test_markdown_keeps_its_headings_and_tables_on_their_own_lines(name: str) -> None:
+    """A rewrap of prose must not pull a heading or a table row into a paragraph (it once did:
+    the README's paper table and its "Reliability" heading ended inside a bullet)."""
+    path = ROOT / name if name == "README.md" else ROOT / "docs" / name
+    text = re.sub(r"```.*?```", "", path.read_text(), flags=re.S)  # code may hold anything
+    lines = text.splitlines()
+    for i, line in enumerate(lines):
+        assert not re.search(r"\S\s+#{2,6} [A-Z]", line), f"{name}:{i + 1}: heading in a line"
+        assert "|---" not in line or line.lstrip().startswith("|"), f"{name}:{i + 1}: table rule"
+        if line.startswith("#") and i + 1 < len(lines):
+            assert lines[i + 1] == "", f"{name}:{i + 1}: a heading is followed by a blank line"

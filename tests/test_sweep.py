@@ -9,7 +9,7 @@ import pytest
 
 from rcnmp_opt.running import rundir
 from rcnmp_opt.running.runner import optimize
-from rcnmp_opt.running.sweep import Job, code_version, run_sweep
+from rcnmp_opt.running.sweep import Job, code_version, machine_id, run_sweep
 
 ENV = "rcnmp/BottlePassing2D-v0"
 
@@ -43,7 +43,44 @@ def test_a_sweep_runs_every_job_as_optimize_would_in_parallel_or_not(tmp_path: P
         ]
         assert a.best_reward == b.best_reward == direct.best_reward
     meta = json.loads((Path(here[0].job.out) / rundir.JOB_FILE).read_text())
-    assert meta == {"job": here[0].job.identity(), "code": code_version(), "finished": True}
+    assert meta == {
+        "job": here[0].job.identity(),
+        "code": code_version(),
+        "machine": machine_id(),
+        "finished": True,
+    }
+    assert all(r.machine == machine_id() for r in here + pool)
+
+
+def test_a_reused_run_says_which_machine_made_it(tmp_path: Path) -> None:
+    job = _jobs(tmp_path)[0]
+    first = run_sweep([job])[0]
+    meta_path = Path(job.out) / rundir.JOB_FILE
+    meta = json.loads(meta_path.read_text())
+    assert first.machine == meta["machine"] == machine_id()
+    # made elsewhere: still the same job and code, so reused, and the result names that machine
+    meta_path.write_text(json.dumps({**meta, "machine": "another CPU [avx512f] numpy 1 torch 2"}))
+    again = run_sweep([job])[0]
+    assert again.reused and again.best_reward == first.best_reward
+    assert again.machine == "another CPU [avx512f] numpy 1 torch 2"
+    # recorded before job.json named its machine
+    meta_path.write_text(json.dumps({k: v for k, v in meta.items() if k != "machine"}))
+    old = run_sweep([job])[0]
+    assert old.reused and old.machine is None
+    # a rerun (another setting) records this machine again
+    changed = Job(**{**job.__dict__, "settings": {"sigma0": 0.3}})
+    assert run_sweep([changed])[0].machine == machine_id()
+    assert json.loads(meta_path.read_text())["machine"] == machine_id()
+
+
+def test_the_machine_id_names_the_cpu_its_vector_units_and_the_numeric_libraries() -> None:
+    import numpy as np
+    import torch
+
+    text = machine_id()
+    assert f"numpy {np.__version__}" in text and f"torch {torch.__version__}" in text
+    model, _, rest = text.partition(" [")
+    assert model and "]" in rest  # a model name, then the vector features in brackets
 
 
 def test_refresh_reuses_same_jobs_resumes_unfinished_ones_and_reruns_stale_ones(

@@ -20,7 +20,6 @@ libraries, since another CPU sums floats in another order and a trained network 
 from __future__ import annotations
 
 import hashlib
-import platform
 import sys
 from pathlib import Path
 from typing import Any
@@ -29,6 +28,7 @@ import gymnasium as gym
 import numpy as np
 
 import rcnmp_opt  # noqa: F401  (registers the rcnmp/... ids)
+from rcnmp_opt.running.sweep import machine_id
 
 GENERATIONS = 3
 SEED = 3
@@ -89,29 +89,10 @@ def generations(env_id: str, algo: str, env_kwargs: dict[str, Any], kw: dict[str
         env.close()
 
 
-SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile")
-"""CPU features that decide which float kernels numpy and torch run."""
-
-
 def machine() -> str:
-    """What decides the candidates' last bits: the CPU model and features, numpy and torch."""
-    from importlib import metadata
-
-    model, flags = platform.processor() or platform.machine(), set()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                key, _, value = line.partition(":")
-                if key.strip() == "model name":
-                    model = value.strip()
-                elif key.strip() == "flags":
-                    flags = set(value.split())
-                    break
-    except OSError:
-        pass
-    simd = ",".join(flag for flag in SIMD_FLAGS if flag in flags)
-    versions = " ".join(f"{pkg} {metadata.version(pkg)}" for pkg in ("numpy", "torch"))
-    return f"{model} [{simd}] {versions}"
+    """What decides the candidates' last bits: the CPU model and features, numpy and torch
+    (:func:`rcnmp_opt.running.sweep.machine_id`, which a sweep's ``job.json`` records too)."""
+    return machine_id()
 
 
 def digest(trajs: np.ndarray) -> str:

@@ -8,8 +8,8 @@ A run folder (written by :func:`rcnmp_opt.running.runner.optimize`)::
     best.npy          the best reference trajectory so far, (T, d) float64 (atomic)
     population.npz    the last generation: trajectories, executed paths, rewards (atomic)
     checkpoint.pt     optimizer + runner state after the last generation (atomic, written last)
-    job.json          only in sweeps: the job that made the run and the code it ran
-                      (:mod:`rcnmp_opt.running.sweep`)
+    job.json          only in sweeps: the job that made the run, the code and the machine it
+                      ran on (:mod:`rcnmp_opt.running.sweep`)
     .lock             the writer's lock (:func:`lock_run`), held for the run's life
 
 Every write but the history's is atomic (a temporary file renamed over the target), so a

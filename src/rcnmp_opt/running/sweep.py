@@ -19,7 +19,9 @@ What happens to a folder that already holds a run is the sweep's ``existing`` po
   counts as the same when the job leaves it at its default, :func:`same_job`); resume it when
   that run is unfinished; delete and rerun it otherwise.
 
-Each run folder gets a ``job.json``: the job, the code version, and whether the run finished.
+Each run folder gets a ``job.json``: the job, the code version, the machine that ran it
+(:func:`machine_id`; a run that trains a network computes other last bits on another CPU or
+torch, so a reused run says where it was made) and whether the run finished.
 
 On Ray (``backend="ray"``), a run lost with its node (the node's raylet killed, the machine gone)
 is run again on another node, continuing from the last checkpoint that reached this machine, up
@@ -34,6 +36,7 @@ import hashlib
 import importlib
 import json
 import os
+import platform
 import secrets
 import shutil
 import tempfile
@@ -131,6 +134,9 @@ class JobResult:
     failed_rollouts: int = 0
     node_retries: int = 0
     """Times the run was started again because its Ray node was lost (``backend="ray"``)."""
+    machine: str | None = None
+    """The machine that made the run, or last continued it (:func:`machine_id`, from
+    ``job.json``; None for a run recorded before ``job.json`` named one)."""
 
     @property
     def ok(self) -> bool:
@@ -257,8 +263,60 @@ def _read_job(out: Path) -> dict[str, Any] | None:
     return data if isinstance(data, dict) else None
 
 
+SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile")
+"""CPU features that decide which float kernels numpy and torch run (:func:`machine_id`)."""
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; else what ``platform`` says, else "unknown")."""
+    return _cpu_info()[0]
+
+
+def _cpu_info() -> tuple[str, frozenset[str]]:
+    model, flags = "", frozenset[str]()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and not model:
+                    model = value.strip()
+                elif key.strip() == "flags":
+                    flags = frozenset(value.split())
+                    break
+    except OSError:
+        pass
+    return model or platform.processor() or platform.machine() or "unknown", flags
+
+
+@lru_cache(maxsize=1)
+def machine_id() -> str:
+    """What decides a run's last bits besides its job and code: ``<CPU model> [<vector
+    features>] numpy <version> torch <version>``. Runs that train a network (RC-NMP+, CNMP,
+    ACNMP) or step a simulator's contacts compute other numbers where this differs.
+
+    >>> "numpy" in machine_id() and "torch" in machine_id()
+    True
+    """
+    from importlib import metadata
+
+    model, flags = _cpu_info()
+    simd = ",".join(flag for flag in SIMD_FLAGS if flag in flags)
+    versions = []
+    for pkg in ("numpy", "torch"):
+        try:
+            versions.append(f"{pkg} {metadata.version(pkg)}")
+        except metadata.PackageNotFoundError:
+            versions.append(f"{pkg} none")
+    return f"{model} [{simd}] {' '.join(versions)}"
+
+
 def _write_job(out: Path, job: Job, finished: bool) -> None:
-    meta = {"job": job.identity(), "code": code_version(), "finished": finished}
+    meta = {
+        "job": job.identity(),
+        "code": code_version(),
+        "machine": machine_id(),
+        "finished": finished,
+    }
     out.mkdir(parents=True, exist_ok=True)
     (out / rundir.JOB_FILE).write_text(json.dumps(meta, indent=2) + "\n")
 
@@ -270,9 +328,12 @@ def _stop_at_success(event: Any) -> bool | None:
 def _result(job: Job, out: Path, reused: bool) -> JobResult:
     run = rundir.load_run(out, population=False)
     rows = run.history
+    meta = _read_job(out) or {}
+    machine = meta.get("machine")
     return JobResult(
         job,
         reused=reused,
+        machine=machine if isinstance(machine, str) else None,
         evaluations=run.evaluations,
         best_reward=run.best_reward,
         first_success=run.first_success,
