@@ -13,6 +13,7 @@ import torch
 from rcnmp_opt import RCNMPConfig, RCNMPOptimizer
 from rcnmp_opt.rcnmp.diagnostics import conditional_fidelity
 from rcnmp_opt.rcnmp.model import RCNMP, sample_batch
+from rcnmp_opt.rcnmp.optimizer import LOCAL_ORIGIN
 from rcnmp_opt.rcnmp.replay import ReplayBuffer
 
 TINY = dict(encoder_layers=(32, 16), decoder_layers=(32,), latent_dim=4)
@@ -1000,13 +1001,15 @@ def test_the_credited_local_search_share_follows_where_the_generations_best_come
         RCNMPConfig(refine_share="greedy")
 
 
-def _subgoal_run(blends: int, with_subgoals: bool = True) -> tuple[RCNMPOptimizer, list]:
+def _subgoal_run(
+    blends: int, with_subgoals: bool = True, **settings: Any
+) -> tuple[RCNMPOptimizer, list]:
     """One generation told on a cheap 1-D objective with two sub-goals: the best rollout reaches
     the first, the three worst the second, the rest neither. Returns the optimizer and the told
     (candidate, reward, info)."""
     opt = RCNMPOptimizer(
         np.zeros((T, 1)), seed=3, population_size=12, train_steps=5, train_steps_first=5,
-        subgoal_blends=blends, **TINY,
+        subgoal_blends=blends, **TINY, **settings,
     )  # fmt: skip
     target = np.sin(np.linspace(0, 3, T))[:, None]
     cands = opt.ask()
@@ -1081,3 +1084,33 @@ def test_subgoal_blends_survive_a_checkpoint_and_refuse_a_changing_count() -> No
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="subgoal_blends"):
             RCNMPConfig(subgoal_blends=bad)
+
+
+def test_local_mutations_move_the_best_in_one_stretch_of_time_only() -> None:
+    opt, _ = _subgoal_run(blends=0, with_subgoals=False, local_mutations=3, local_width=0.1)
+    best = opt.buffer.trajectories[opt.buffer.best_index()]
+    cands = opt.ask()
+    local = [c for c in cands if c.origin == LOCAL_ORIGIN]
+    assert len(cands) == 12 and cands[-3:] == local
+    for c in local:  # the window (width 0.1 T) holds the move within 0.45 T of its peak
+        moved = np.abs(c.trajectory - best)[:, 0]
+        near = np.abs(np.arange(T) - np.argmax(moved)) <= 0.45 * T
+        assert moved.max() > 0 and moved[near].sum() >= 0.99 * moved.sum()
+    # a mutation of the whole trajectory does not: its noise spreads over the horizon
+    spread = opt.noise(50, 1.0)[..., 0]
+    shares = [np.abs(x)[np.abs(np.arange(T) - np.argmax(np.abs(x))) <= 0.45 * T].sum()
+              / np.abs(x).sum() for x in spread]  # fmt: skip
+    assert np.median(shares) < 0.9
+    # Their rewards move neither the model's step size nor its success rate.
+    sigma = opt.step_size.sigma
+    opt.tell(cands, [1e6 if c.origin == LOCAL_ORIGIN else -1e6 for c in cands])
+    assert opt.step_size.success_rate == 0.0 and opt.step_size.sigma < sigma
+    for bad in ({"local_mutations": -1}, {"local_mutations": 1.5}, {"local_width": 0.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            RCNMPConfig(**bad)
+
+
+def test_no_local_mutations_by_default_changes_no_draw() -> None:
+    plain, _ = _subgoal_run(blends=0, with_subgoals=False)
+    assert plain.config.population.local_mutations == 0
+    assert all(c.origin != LOCAL_ORIGIN for c in plain.ask())

@@ -222,11 +222,17 @@ class PopulationSettings(SettingsGroup):
     """Share of the decoded samples shifted along the best's last move, two-point adapted."""
     subgoal_blends: int = 4
     """Candidates a generation blending the best with rollouts reaching a sub-goal it misses."""
+    local_mutations: int = 0
+    """Candidates a generation that mutate the best in one stretch of time only (0: none)."""
+    local_width: float = 0.1
+    """The time scale of a local mutation's window, a share of the horizon (> 0)."""
 
     def __post_init__(self) -> None:
         check_choice(self, "latents", LATENT_SAMPLERS)
         check_int(self, "drift", 0)
         check_int(self, "subgoal_blends", 0)
+        check_int(self, "local_mutations", 0)
+        check_number(self, "local_width", positive=True)
         check_fraction(self, "momentum")
         check_number(self, "elite_scale")
         check_choice(self, "elite_adaptation", ("fixed", "step_size"))

@@ -12,7 +12,8 @@ changes):
 
     Beside the model's candidates: a local search around the best (from the first success), and
     blends of the best with rollouts that reached a sub-goal it misses (tasks that report
-    ``info["subgoals"]``; ``population.subgoal_blends``).
+    ``info["subgoals"]``; ``population.subgoal_blends``); as an option, mutations of the best in
+    one stretch of time (``population.local_mutations``, 0 by default).
 
 ``tell`` (:meth:`RCNMPOptimizer._update`), once the generation is complete
     6. buffer: the scored trajectories enter the replay buffer under its retention policy;
@@ -57,7 +58,14 @@ from rcnmp_opt.rcnmp.strategies import (
     unit_scale,
 )
 
-__all__ = ["BLEND_ORIGIN", "DRIFT_ORIGIN", "REFINE_ORIGIN", "RCNMPConfig", "RCNMPOptimizer"]
+__all__ = [
+    "BLEND_ORIGIN",
+    "DRIFT_ORIGIN",
+    "LOCAL_ORIGIN",
+    "REFINE_ORIGIN",
+    "RCNMPConfig",
+    "RCNMPOptimizer",
+]
 
 REFINE_ORIGIN = "best+mutation"
 """The origin of the refinement candidates (``population.refine_fraction``)."""
@@ -71,6 +79,10 @@ SUBGOAL_PARTNERS = 5
 """Rollouts kept per sub-goal as blend partners: the best-rewarded that reached it."""
 BLEND_WIDTH = 0.05
 """The time scale of a blend's sigmoid, a share of the horizon."""
+LOCAL_ORIGIN = "best+local"
+"""The origin of the best mutated in one stretch of time (``population.local_mutations``)."""
+LOCAL_GAIN = 2.0
+"""A local mutation's noise at its window's centre, as a multiple of the mutation's scale."""
 SHIFTED_ORIGIN = "shifted"
 """The origin of the decoded samples shifted along the best's last move (``momentum_share``)."""
 
@@ -265,7 +277,8 @@ class RCNMPOptimizer(BaseOptimizer):
         n_drift = max(0, min(p.drift, n - n_refine - 1)) if self.drift_from is not None else 0
         missed = self._missed_subgoals()
         n_blend = max(0, min(p.subgoal_blends, n - n_refine - n_drift - 1)) if missed else 0
-        n_model = n - n_refine - n_drift - n_blend
+        n_local = max(0, min(p.local_mutations, n - n_refine - n_drift - n_blend - 1))
+        n_model = n - n_refine - n_drift - n_blend - n_local
         n_cross = (
             int(n_model * p.crossover_fraction) // 2 * 2 if p.crossover and n_model >= 2 else 0
         )
@@ -305,7 +318,22 @@ class RCNMPOptimizer(BaseOptimizer):
         if n_blend:
             trajs = np.concatenate([trajs, self._subgoal_blends(n_blend, missed)])
             origins += [BLEND_ORIGIN] * n_blend
+        if n_local:
+            trajs = np.concatenate([trajs, self._local_mutations(n_local)])
+            origins += [LOCAL_ORIGIN] * n_local
         return [Proposal(t, o) for t, o in zip(trajs, origins, strict=True)]
+
+    def _local_mutations(self, n: int) -> np.ndarray:
+        """``n`` trajectories (n, T, d): the buffer's best plus the mutation's smoothed noise
+        (independent knots, at the current scale) times a Gaussian window of time, of width
+        ``population.local_width`` of the horizon, centred on a uniformly drawn time and
+        :data:`LOCAL_GAIN` high, so that one stretch of the trajectory moves and the rest stays."""
+        best = self.buffer.trajectories[self.buffer.best_index()]
+        T = self.horizon
+        centres = self.rng.uniform(0.0, T, (n, 1))
+        width = self.config.population.local_width * T
+        window = LOCAL_GAIN * np.exp(-0.5 * ((np.arange(T) - centres) / width) ** 2)
+        return best + window[..., None] * self.noise(n, self.current_mutation_scale())
 
     def _missed_subgoals(self) -> list[int]:
         """The sub-goals the best told rollout misses that some rollout reached."""
@@ -754,7 +782,7 @@ def _doubled_or_halved(step: float, won: bool) -> float:
 
 def _from_model(e: Evaluation) -> bool:
     """Whether a told candidate came from the model (not the local search or the drift)."""
-    return e.candidate.origin not in (REFINE_ORIGIN, DRIFT_ORIGIN, BLEND_ORIGIN)
+    return e.candidate.origin not in (REFINE_ORIGIN, DRIFT_ORIGIN, BLEND_ORIGIN, LOCAL_ORIGIN)
 
 
 NOISE_TO_BOX = (0.005, 0.5)
