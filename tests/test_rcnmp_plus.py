@@ -1114,3 +1114,24 @@ def test_no_local_mutations_by_default_changes_no_draw() -> None:
     plain, _ = _subgoal_run(blends=0, with_subgoals=False)
     assert plain.config.population.local_mutations == 0
     assert all(c.origin != LOCAL_ORIGIN for c in plain.ask())
+
+
+def test_local_mutations_can_stop_at_the_first_success() -> None:
+    def run(until: str) -> list[list[str]]:
+        opt = RCNMPOptimizer(
+            np.zeros((T, 1)), seed=4, population_size=12, train_steps=5, train_steps_first=5,
+            local_mutations=2, local_until=until, refine_fraction=0.0, **TINY,
+        )  # fmt: skip
+        origins = []
+        for g in range(4):
+            cands = opt.ask()
+            origins.append([c.origin for c in cands])
+            infos = [{"success": g == 1 and k == 0} for k in range(len(cands))]  # one, in gen 1
+            opt.tell(cands, [float(-k) for k in range(len(cands))], infos)
+        return origins
+
+    for name, origins in (("end", run("end")), ("success", run("success"))):
+        counts = [o.count(LOCAL_ORIGIN) for o in origins]
+        assert counts == ([0, 2, 2, 2] if name == "end" else [0, 2, 0, 0]), (name, counts)
+    with pytest.raises(ValueError, match="local_until"):
+        RCNMPConfig(local_until="never")

@@ -226,6 +226,8 @@ class PopulationSettings(SettingsGroup):
     """Candidates a generation that mutate the best in one stretch of time only (0: none)."""
     local_width: float = 0.1
     """The time scale of a local mutation's window, a share of the horizon (> 0)."""
+    local_until: Literal["end", "success"] = "end"
+    """Local mutations in every generation, or only until a told rollout reported success."""
 
     def __post_init__(self) -> None:
         check_choice(self, "latents", LATENT_SAMPLERS)
@@ -233,6 +235,7 @@ class PopulationSettings(SettingsGroup):
         check_int(self, "subgoal_blends", 0)
         check_int(self, "local_mutations", 0)
         check_number(self, "local_width", positive=True)
+        check_choice(self, "local_until", ("end", "success"))
         check_fraction(self, "momentum")
         check_number(self, "elite_scale")
         check_choice(self, "elite_adaptation", ("fixed", "step_size"))

@@ -277,7 +277,10 @@ class RCNMPOptimizer(BaseOptimizer):
         n_drift = max(0, min(p.drift, n - n_refine - 1)) if self.drift_from is not None else 0
         missed = self._missed_subgoals()
         n_blend = max(0, min(p.subgoal_blends, n - n_refine - n_drift - 1)) if missed else 0
-        n_local = max(0, min(p.local_mutations, n - n_refine - n_drift - n_blend - 1))
+        local = p.local_until == "end" or not self.succeeded
+        n_local = (
+            max(0, min(p.local_mutations, n - n_refine - n_drift - n_blend - 1)) if local else 0
+        )
         n_model = n - n_refine - n_drift - n_blend - n_local
         n_cross = (
             int(n_model * p.crossover_fraction) // 2 * 2 if p.crossover and n_model >= 2 else 0
