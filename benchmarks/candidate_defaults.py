@@ -318,12 +318,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         "screen": screening,
         "both": f"the protocol's tuning instances and {args.instances} {screening}",
     }[args.split]
+    elsewhere = made_elsewhere(rows)  # reused runs another machine made, if any
     lines = [
         f"# Candidate default `{name}` on the {where} split",
         "",
         f"`{command_line('candidate_defaults.py', argv)}`: {len(rows)} runs, "
         f"{sum(not r['reused'] for r in rows)} run now, {wall / 60:.1f} min. {machine_line()}."
-        + (f" {made_elsewhere(rows)}" if made_elsewhere(rows) else ""),
+        + (f" {elsewhere}" if elsewhere else ""),
         "",
         "RC-NMP+ with its defaults against the defaults with "
         + ", ".join(f"`{k}={v}`" for k, v in relative.items())

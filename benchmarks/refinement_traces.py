@@ -203,12 +203,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         traces.setdefault(family, {}).setdefault(method, []).append(trace(history))
     name = "-".join(a.replace("=", "-") for a in args.set)
     label = ", ".join(args.set) if args.set else "default"
+    elsewhere = made_elsewhere(rows)  # reused runs another machine made, if any
     lines = [
         f"# Refinement traces: RC-NMP+ ({label}) and CMA-ES (tuned) on the test split",
         "",
         f"`{command_line('refinement_traces.py', argv)}`: {len(rows)} runs, "
         f"{sum(not r['reused'] for r in rows)} run now, {wall / 60:.1f} min. {machine_line()}."
-        + (f" {made_elsewhere(rows)}" if made_elsewhere(rows) else ""),
+        + (f" {elsewhere}" if elsewhere else ""),
         "",
         "Mean ± standard error over the instances. Refinement: best reward at the budget minus "
         "at half of it. Step size in each method's own units, as a share of its first "

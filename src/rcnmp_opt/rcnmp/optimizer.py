@@ -784,7 +784,8 @@ def _doubled_or_halved(step: float, won: bool) -> float:
 
 
 def _from_model(e: Evaluation) -> bool:
-    """Whether a told candidate came from the model (not the local search or the drift)."""
+    """Whether a told candidate came from the model (not the local search, the drift, the
+    sub-goal blends or the local mutations): the candidates the step-size rule judges."""
     return e.candidate.origin not in (REFINE_ORIGIN, DRIFT_ORIGIN, BLEND_ORIGIN, LOCAL_ORIGIN)
 
 

@@ -325,11 +325,10 @@ def _stop_at_success(event: Any) -> bool | None:
     return False if event.row["first_success"] is not None else None
 
 
-def _result(job: Job, out: Path, reused: bool) -> JobResult:
+def _result(job: Job, out: Path, machine: Any, reused: bool) -> JobResult:
+    """The job's result read from its run folder; ``machine``: the one its ``job.json`` names."""
     run = rundir.load_run(out, population=False)
     rows = run.history
-    meta = _read_job(out) or {}
-    machine = meta.get("machine")
     return JobResult(
         job,
         reused=reused,
@@ -371,7 +370,7 @@ def run_job(
                 else:  # resuming needs the very settings (a field added since: run it again)
                     same = config.get("settings") == resolved_settings(job)
             if same and meta is not None and meta.get("finished"):
-                return _result(job, folder, reused=True)
+                return _result(job, folder, meta.get("machine"), reused=True)
             if existing == "refresh" and not same:
                 with rundir.lock_run(folder):  # never delete a run another process is writing
                     shutil.rmtree(folder)
@@ -393,7 +392,7 @@ def run_job(
             callbacks=[*callbacks, *([_stop_at_success] if job.stop_at_success else [])],
         )
         _write_job(folder, job, finished=True)
-        return _result(job, folder, reused=False)
+        return _result(job, folder, machine_id(), reused=False)
     except Exception as exc:
         return JobResult(job, error=_describe(exc))
 
