@@ -2,7 +2,11 @@
 
 ``tests/golden/candidates.npz`` was recorded by ``tests/golden/record.py`` before the
 architecture rework (commit 9d0c94b): the first three generations of each case, fed the task's
-own rewards. A refactor that changes what any optimizer proposes fails here.
+own rewards. A refactor that changes what any optimizer proposes fails here. The four RC-NMP
+cases were recorded again when the training's gradients became hand-derived
+(``rcnmp/gradients.py``): the same gradients to float32 rounding (``tests/test_gradients.py``),
+whose last bits moved the candidates after a training by a mean of 0.002 to 0.048 by the third
+generation; every other case stayed bit-identical.
 
 Bit-identity is asserted on the machine of the recording (``record.machine()``: CPU model and
 features, numpy and torch). Elsewhere floats are summed in another order: the numpy methods'

@@ -44,6 +44,7 @@ from rcnmp_opt.core.optimizer import (
 from rcnmp_opt.core.threads import torch_threads
 from rcnmp_opt.core.torch_safety import avoid_llvm_clash
 from rcnmp_opt.rcnmp.config import RCNMPConfig
+from rcnmp_opt.rcnmp.gradients import loss_and_grad
 from rcnmp_opt.rcnmp.model import RCNMP, init_weights, sample_batch
 from rcnmp_opt.rcnmp.operators import crossover_latents, draw_cuts, smooth_noise
 from rcnmp_opt.rcnmp.refine import REFINEMENTS
@@ -625,9 +626,14 @@ class RCNMPOptimizer(BaseOptimizer):
             b = sample_batch(
                 trajs, rewards, t.batch_size, t.obs_max, t.n_targets, self.torch_rng, weights=w
             )
-            total, nll, kl = self.model.loss(b.to(self.device), t.beta, noise, self.horizon)
-            self._adam.zero_grad(set_to_none=True)
-            total.backward()
+            if t.gradients == "fused":
+                total, nll, kl = loss_and_grad(
+                    self.model, b.to(self.device), t.beta, noise, self.horizon
+                )
+            else:
+                total, nll, kl = self.model.loss(b.to(self.device), t.beta, noise, self.horizon)
+                self._adam.zero_grad(set_to_none=True)
+                total.backward()
             self._adam.step()
             if FLUSH_EVERY and done % FLUSH_EVERY == 0:
                 flush_tiny_moments(self._adam)

@@ -1,0 +1,147 @@
+"""The hand-derived training gradients (``rcnmp/gradients.py``) against autograd's."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import rcnmp_opt  # noqa: F401  (registers the environments)
+from rcnmp_opt import RCNMPConfig, RCNMPOptimizer
+from rcnmp_opt.rcnmp.gradients import loss_and_grad
+from rcnmp_opt.rcnmp.model import RCNMP, TrainingBatch, init_weights, sample_batch
+
+T, D = 60, 2
+VARIANTS: dict[str, dict[str, Any]] = {
+    "rcnmp+ (basis decoder, reward bumps)": dict(decoder_basis=12, reward_features=6),
+    "paper (MLP of z, t, r)": dict(),
+    "time bumps": dict(time_features=5),
+    "one hidden layer": dict(latent_dim=3, encoder_layers=(8,), decoder_layers=(8,)),
+}
+
+
+def _model(kwargs: dict[str, Any]) -> RCNMP:
+    sizes = dict(latent_dim=5, encoder_layers=(24, 16, 8), decoder_layers=(24, 16))
+    model = RCNMP(dim=D, **{**sizes, **kwargs})
+    init_weights(model, torch.Generator().manual_seed(1))
+    return model
+
+
+def _batch(n_obs: int = 5, n_targets: int = 16) -> TrainingBatch:
+    g = torch.Generator().manual_seed(2)
+    trajs = torch.randn(30, T, D, generator=g).cumsum(1) * 0.1
+    rewards = torch.rand(30, generator=g)
+    return sample_batch(trajs, rewards, 12, n_obs, n_targets, g)
+
+
+def _autograd(model: RCNMP, batch: TrainingBatch, beta: float, horizon: int | None):
+    model.zero_grad(set_to_none=True)
+    g = torch.Generator().manual_seed(7)
+    total, nll, kl = model.loss(batch, beta, g, horizon)
+    total.backward()
+    grads = {k: p.grad.clone() for k, p in model.named_parameters() if p.grad is not None}
+    return (total.item(), nll.item(), kl.item()), grads, g
+
+
+def _fused(model: RCNMP, batch: TrainingBatch, beta: float, horizon: int | None):
+    model.zero_grad(set_to_none=True)
+    g = torch.Generator().manual_seed(7)
+    total, nll, kl = loss_and_grad(model, batch, beta, g, horizon)
+    assert not total.requires_grad  # no graph was recorded
+    grads = {k: p.grad.clone() for k, p in model.named_parameters() if p.grad is not None}
+    return (total.item(), nll.item(), kl.item()), grads, g
+
+
+def _assert_same_gradients(want: dict[str, torch.Tensor], got: dict[str, torch.Tensor]) -> None:
+    assert got.keys() == want.keys()  # every parameter has its gradient
+    for name, grad in want.items():
+        assert got[name].shape == grad.shape, name
+        scale = float(grad.abs().max()) + 1e-12
+        err = float((got[name] - grad).abs().max())
+        assert err <= 1e-5 * scale, f"{name}: off by {err:.3g} of {scale:.3g}"
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+@pytest.mark.parametrize("horizon", [T, None])
+def test_loss_and_every_gradient_match_autograd(variant: str, horizon: int | None) -> None:
+    model, batch = _model(VARIANTS[variant]), _batch()
+    want_loss, want, g_want = _autograd(model, batch, 0.3, horizon)
+    got_loss, got, g_got = _fused(model, batch, 0.3, horizon)
+    np.testing.assert_allclose(got_loss, want_loss, rtol=1e-5, atol=1e-6)
+    _assert_same_gradients(want, got)
+    # the same draws: both generators were advanced by the one latent noise draw
+    assert torch.equal(torch.rand(4, generator=g_want), torch.rand(4, generator=g_got))
+
+
+def test_gradients_match_with_one_observation_and_every_target() -> None:
+    model = _model(VARIANTS["rcnmp+ (basis decoder, reward bumps)"])
+    batch = _batch(n_obs=1, n_targets=T)  # one observation a sample; every time point a target
+    _, want, _ = _autograd(model, batch, 1.0, T)
+    _, got, _ = _fused(model, batch, 1.0, T)
+    _assert_same_gradients(want, got)
+
+
+def test_a_sample_without_observations_is_encoded_as_autograd_encodes_it() -> None:
+    model = _model(VARIANTS["paper (MLP of z, t, r)"])
+    batch = _batch()
+    mask = batch.obs_mask.clone()
+    mask[3] = 0.0  # model.encode averages no observation to zero: the prior's input
+    batch = batch._replace(obs_mask=mask)
+    want_loss, want, _ = _autograd(model, batch, 0.5, None)
+    got_loss, got, _ = _fused(model, batch, 0.5, None)
+    np.testing.assert_allclose(got_loss, want_loss, rtol=1e-5)
+    _assert_same_gradients(want, got)
+
+
+def test_a_wrong_gradient_would_be_caught() -> None:
+    """The comparison is sharp enough to see one layer's gradient off by 0.1 %."""
+    model, batch = _model(VARIANTS["paper (MLP of z, t, r)"]), _batch()
+    _, want, _ = _autograd(model, batch, 0.3, None)
+    _, got, _ = _fused(model, batch, 0.3, None)
+    got["encoder.2.weight"] = got["encoder.2.weight"] * 1.001
+    with pytest.raises(AssertionError, match=r"encoder\.2\.weight"):
+        _assert_same_gradients(want, got)
+
+
+def _run(gradients: str, generations: int = 3) -> tuple[RCNMPOptimizer, list[np.ndarray]]:
+    env = gym.make("rcnmp/BottlePassing2D-v0")
+    opt = RCNMPOptimizer.from_env(
+        env, seed=0, population_size=8, train_steps_first=60, train_steps=30,
+        train_gradients=gradients,
+    )  # fmt: skip
+    proposed = []
+    for _ in range(generations):
+        cands = opt.ask()
+        trajs = np.stack([c.trajectory for c in cands])
+        rewards, info = env.unwrapped.score(trajs)
+        opt.tell(cands, rewards.tolist(), [{"success": bool(s)} for s in info["success"]])
+        proposed.append(trajs)
+    env.close()
+    return opt, proposed
+
+
+def test_an_optimizer_trains_the_same_network_either_way() -> None:
+    fused, fused_trajs = _run("fused")
+    auto, auto_trajs = _run("autograd")
+    assert fused.config.training.gradients == "fused"
+    assert fused.trained_steps == auto.trained_steps > 0
+    np.testing.assert_array_equal(fused_trajs[0], auto_trajs[0])  # before any training
+    # rounding apart, the same weights: Adam's division by a gradient's running size moves a
+    # weight whose gradient is near zero by its full step either way, so a few weights differ by
+    # more; on average every layer's agree to a hundredth of their size
+    for name, p in fused.model.state_dict().items():
+        q = auto.model.state_dict()[name]
+        assert float((p - q).abs().mean()) < 0.01 * float(q.abs().mean()), name
+    np.testing.assert_allclose(fused.last_loss["nll"], auto.last_loss["nll"], rtol=1e-3)
+    for a, b in zip(fused_trajs[1:], auto_trajs[1:], strict=True):
+        assert float(np.abs(a - b).mean()) < 1e-3
+
+
+def test_the_default_is_fused_and_a_bad_choice_names_the_choices() -> None:
+    assert RCNMPConfig().training.gradients == "fused"
+    assert RCNMPConfig.preset("paper").training.gradients == "fused"
+    with pytest.raises(ValueError, match="autograd"):
+        RCNMPConfig(train_gradients="numeric")
