@@ -6,7 +6,10 @@ own rewards. A refactor that changes what any optimizer proposes fails here. The
 cases were recorded again when the training's gradients became hand-derived
 (``rcnmp/gradients.py``): the same gradients to float32 rounding (``tests/test_gradients.py``),
 whose last bits moved the candidates after a training by a mean of 0.002 to 0.048 by the third
-generation; every other case stayed bit-identical.
+generation; every other case stayed bit-identical. The two via-point cases were recorded once
+more when Adam came to step one flat tensor of all the parameters (``FlatParameters``): the same
+update, but a few numbers of some tensor sizes round by one unit in the last place the other way
+(moving them by 0.0002 and 0.027 by the third generation; the bottle cases stayed bit-identical).
 
 Bit-identity is asserted on the machine of the recording (``record.machine()``: CPU model and
 features, numpy and torch). Elsewhere floats are summed in another order: the numpy methods'

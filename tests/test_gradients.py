@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import gymnasium as gym
@@ -13,6 +14,7 @@ import rcnmp_opt  # noqa: F401  (registers the environments)
 from rcnmp_opt import RCNMPConfig, RCNMPOptimizer
 from rcnmp_opt.rcnmp.gradients import loss_and_grad
 from rcnmp_opt.rcnmp.model import RCNMP, TrainingBatch, init_weights, sample_batch
+from rcnmp_opt.rcnmp.optimizer import FlatParameters
 
 T, D = 60, 2
 VARIANTS: dict[str, dict[str, Any]] = {
@@ -145,3 +147,57 @@ def test_the_default_is_fused_and_a_bad_choice_names_the_choices() -> None:
     assert RCNMPConfig.preset("paper").training.gradients == "fused"
     with pytest.raises(ValueError, match="autograd"):
         RCNMPConfig(train_gradients="numeric")
+
+
+def test_flat_parameters_are_the_models_and_adam_steps_them_as_it_steps_each() -> None:
+    model = _model(VARIANTS["rcnmp+ (basis decoder, reward bumps)"])
+    each = _model(VARIANTS["rcnmp+ (basis decoder, reward bumps)"])  # the same weights
+    flat = FlatParameters(model)
+    with torch.no_grad():
+        flat.flat[0] = 5.0  # the parameters are views of the flat tensor
+    assert float(next(model.parameters()).detach().reshape(-1)[0]) == 5.0
+    with torch.no_grad():
+        flat.flat[0] = next(each.parameters()).reshape(-1)[0]
+    adam_flat = torch.optim.Adam([flat.flat], lr=3e-3, fused=True)
+    adam_each = torch.optim.Adam(each.parameters(), lr=3e-3, fused=True)
+    batch = _batch()
+    for _ in range(5):
+        for m in (model, each):
+            loss_and_grad(m, batch, 0.3, torch.Generator().manual_seed(7), T)
+        flat.gather_grads()
+        adam_flat.step()
+        adam_each.step()
+    for p, q in zip(model.parameters(), each.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=0, atol=1e-6)
+    # checkpoints keep torch's form, one entry a parameter: what per-parameter Adam writes
+    state = flat.adam_state(adam_flat)
+    want = adam_each.state_dict()
+    assert state["param_groups"] == want["param_groups"]
+    assert state["state"].keys() == want["state"].keys()
+    for i, entry in want["state"].items():
+        for key, value in entry.items():
+            torch.testing.assert_close(state["state"][i][key], value, rtol=0, atol=1e-6)
+    # and such a state (written before) loads back onto the flat tensor
+    fresh = torch.optim.Adam([FlatParameters(_model({})).flat], lr=3e-3, fused=True)
+    assert fresh.state_dict()["state"] == {}
+    adam_flat.load_state_dict(flat.flat_adam_state(want))
+    torch.testing.assert_close(
+        adam_flat.state_dict()["state"][0]["exp_avg"],
+        torch.cat([e["exp_avg"].reshape(-1) for e in want["state"].values()]),
+    )
+
+
+def test_an_adam_state_that_does_not_fit_is_refused_by_name() -> None:
+    model = _model({})
+    flat = FlatParameters(model)
+    adam = torch.optim.Adam(model.parameters(), lr=1e-3)
+    loss_and_grad(model, _batch(), 0.3, None, None)
+    adam.step()
+    state = copy.deepcopy(adam.state_dict())
+    state["state"][2]["exp_avg"] = torch.zeros(3)
+    with pytest.raises(ValueError, match="exp_avg"):
+        flat.flat_adam_state(state)
+    state = copy.deepcopy(adam.state_dict())
+    del state["state"][1]
+    with pytest.raises(ValueError, match="parameters' moments"):
+        flat.flat_adam_state(state)

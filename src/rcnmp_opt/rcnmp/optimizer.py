@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -129,6 +130,72 @@ def window_stalled(previous: float, mean: float, tolerance: float, measure: str)
     return previous - mean < tolerance * scale
 
 
+class FlatParameters:
+    """The model's parameters as views of one flat tensor, so that Adam steps one tensor.
+
+    Adam's step over the network's 24 weight and bias tensors took 0.44 to 0.57 ms of a 3.2 ms
+    training step on the AMD EPYC (torch 2.13.0+cpu), most of it torch's per-tensor bookkeeping,
+    not the update (``docs/method.md``, "Gradients by hand"). Every parameter of ``model`` now
+    lives in :attr:`flat` (its ``.data`` a view), Adam updates :attr:`flat`, and
+    :meth:`gather_grads` copies the parameters' gradients into ``flat.grad`` before each step.
+    The update of every number is the same. Checkpoints keep torch's per-parameter Adam state
+    (:meth:`adam_state`, :meth:`flat_adam_state`), so a checkpoint written before loads and one
+    written now loads in code before.
+
+    The views hold while the model stays where it is: make this after ``model.to(device)``.
+    """
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        self.params = list(model.parameters())
+        with torch.no_grad():
+            flat = torch.cat([p.detach().reshape(-1) for p in self.params])
+        self.flat = torch.nn.Parameter(flat)
+        self.sizes = [p.numel() for p in self.params]
+        for p, view in zip(self.params, self.flat.data.split(self.sizes), strict=True):
+            p.data = view.view_as(p)
+
+    def gather_grads(self) -> None:
+        """``flat.grad``: the parameters' gradients, end to end (one copy)."""
+        self.flat.grad = torch.cat([p.grad.reshape(-1) for p in self.params])  # type: ignore[union-attr]
+
+    def adam_state(self, adam: torch.optim.Optimizer) -> dict[str, Any]:
+        """Adam's ``state_dict`` as torch writes it for one entry a parameter."""
+        full = adam.state_dict()
+        entry = full["state"].get(0)
+        state: dict[int, dict[str, torch.Tensor]] = {}
+        if entry is not None:
+            moments = {k: entry[k].split(self.sizes) for k in ("exp_avg", "exp_avg_sq")}
+            for i, p in enumerate(self.params):
+                state[i] = {"step": entry["step"].clone()}
+                state[i].update({k: m[i].view_as(p).clone() for k, m in moments.items()})
+        (group,) = full["param_groups"]
+        group = {**group, "params": list(range(len(self.params)))}
+        return {"state": state, "param_groups": [group]}
+
+    def flat_adam_state(self, state: dict[str, Any]) -> dict[str, Any]:
+        """:meth:`adam_state`'s form as the state of Adam on :attr:`flat`; ``ValueError`` where
+        it does not fit the parameters (``check_torch_optimizer_state``)."""
+        check_torch_optimizer_state(SimpleNamespace(param_groups=[{"params": self.params}]), state)
+        entries = {int(k): v for k, v in state["state"].items()}
+        (group,) = state["param_groups"]
+        flat_group = {**group, "params": [0]}
+        if not entries:
+            return {"state": {}, "param_groups": [flat_group]}
+        if len(entries) != len(self.params):
+            raise ValueError(
+                f"the torch optimizer state holds {len(entries)} parameters' moments, the "
+                f"model has {len(self.params)}"
+            )
+        ordered = [entries[i] for i in range(len(self.params))]
+        steps = {float(e["step"]) for e in ordered}
+        if len(steps) != 1:
+            raise ValueError(f"the torch optimizer state's parameters took unequal steps: {steps}")
+        entry = {"step": ordered[0]["step"]}
+        for k in ("exp_avg", "exp_avg_sq"):
+            entry[k] = torch.cat([e[k].reshape(-1) for e in ordered])
+        return {"state": {0: entry}, "param_groups": [flat_group]}
+
+
 class RCNMPOptimizer(BaseOptimizer):
     """Reward-Conditioned Neural Movement Primitives as an ask/tell optimizer (maximizes reward).
 
@@ -189,10 +256,9 @@ class RCNMPOptimizer(BaseOptimizer):
         init_weights(self.model, self.torch_rng)
         self.model.to(self.device)
         avoid_llvm_clash()  # Adam imports torch._dynamo (and triton): see core/torch_safety.py
-        # fused: one kernel for all parameters (the per-tensor loop was a fifth of a step on CPU)
-        self._adam = torch.optim.Adam(
-            self.model.parameters(), lr=c.training.learning_rate, fused=True
-        )
+        # fused: one kernel (the per-tensor loop was a fifth of a step on CPU), on one flat tensor
+        self._params = FlatParameters(self.model)
+        self._adam = torch.optim.Adam([self._params.flat], lr=c.training.learning_rate, fused=True)
         r = c.replay
         self.buffer = ReplayBuffer(
             self.horizon,
@@ -632,8 +698,9 @@ class RCNMPOptimizer(BaseOptimizer):
                 )
             else:
                 total, nll, kl = self.model.loss(b.to(self.device), t.beta, noise, self.horizon)
-                self._adam.zero_grad(set_to_none=True)
+                self.model.zero_grad(set_to_none=True)
                 total.backward()
+            self._params.gather_grads()
             self._adam.step()
             if FLUSH_EVERY and done % FLUSH_EVERY == 0:
                 flush_tiny_moments(self._adam)
@@ -682,7 +749,7 @@ class RCNMPOptimizer(BaseOptimizer):
 
     # ------------------------------------------------------------------ state
     def _algo_state(self) -> dict[str, Any]:
-        adam = self._adam.state_dict()
+        adam = self._params.adam_state(self._adam)
         return {
             "model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
             "adam_state": {str(k): v for k, v in adam["state"].items()},
@@ -731,8 +798,7 @@ class RCNMPOptimizer(BaseOptimizer):
             "state": {int(k): v for k, v in state["adam_state"].items()},
             "param_groups": state["adam_groups"],
         }
-        check_torch_optimizer_state(self._adam, adam)
-        self._adam.load_state_dict(adam)
+        self._adam.load_state_dict(self._params.flat_adam_state(adam))
         held = len(state["buffer"]["rewards"])
         if held > self.buffer.capacity:
             raise ValueError(
