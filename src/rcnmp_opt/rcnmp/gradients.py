@@ -32,7 +32,7 @@ from typing import cast
 import torch
 from torch import nn
 
-from rcnmp_opt.rcnmp.model import _HALF_LOG_2PI, RCNMP, TrainingBatch, take_rows
+from rcnmp_opt.rcnmp.model import _HALF_LOG_2PI, RCNMP, TrainingBatch
 
 __all__ = ["loss_and_grad"]
 
@@ -111,10 +111,7 @@ def loss_and_grad(
     n_t = batch.target_t.shape[1]
     phi = None
     if model.decoder_basis:
-        if horizon is not None and batch.target_index is not None:
-            phi = take_rows(model.grid_basis(horizon, mu.device, mu.dtype), batch.target_index)
-        else:
-            phi = model.basis(batch.target_t[..., 0])
+        phi = model.target_basis(batch, horizon)
         dec = _forward(decoder, torch.cat([z, reward], dim=-1), relu_last=False)
         out = torch.bmm(phi, dec[-1].view(B, 2 * d, -1).transpose(1, 2))  # (B, n_t, 2d)
     else:

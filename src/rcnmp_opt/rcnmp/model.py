@@ -174,6 +174,15 @@ class RCNMP(nn.Module):
                 self._grid_bases[key] = self.basis(grid)
         return self._grid_bases[key]
 
+    def target_basis(self, batch: TrainingBatch, horizon: int | None = None) -> torch.Tensor:
+        """The basis decoder's bumps of the batch's target times, (B, n_target, K): looked up
+        in :meth:`grid_basis` when ``horizon`` and ``batch.target_index`` are given, else
+        computed (the same values)."""
+        t = batch.target_t
+        if horizon is not None and batch.target_index is not None:
+            return take_rows(self.grid_basis(horizon, t.device, t.dtype), batch.target_index)
+        return self.basis(t[..., 0])
+
     def encode(
         self,
         obs_t: torch.Tensor,
@@ -252,9 +261,7 @@ class RCNMP(nn.Module):
         mu, logvar = self.encode(batch.obs_t, batch.obs_y, batch.reward, batch.obs_mask)
         eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
         z = mu + torch.exp(0.5 * logvar) * eps  # reparameterization
-        phi = None
-        if self.decoder_basis and horizon is not None and batch.target_index is not None:
-            phi = take_rows(self.grid_basis(horizon, mu.device, mu.dtype), batch.target_index)
+        phi = self.target_basis(batch, horizon) if self.decoder_basis else None
         mean, std = self.decode(z, batch.target_t, batch.reward, phi)
         nll = 0.5 * (((batch.target_y - mean) / std) ** 2) + torch.log(std) + _HALF_LOG_2PI
         nll = nll.sum(-1).mean(-1)  # (B,): per target point, summed over dimensions

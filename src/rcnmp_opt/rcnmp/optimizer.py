@@ -155,8 +155,13 @@ class FlatParameters:
             p.data = view.view_as(p)
 
     def gather_grads(self) -> None:
-        """``flat.grad``: the parameters' gradients, end to end (one copy)."""
-        self.flat.grad = torch.cat([p.grad.reshape(-1) for p in self.params])  # type: ignore[union-attr]
+        """``flat.grad``: the parameters' gradients, end to end (one copy, into the same tensor
+        every step)."""
+        grads = [p.grad.reshape(-1) for p in self.params]  # type: ignore[union-attr]
+        if self.flat.grad is None:
+            self.flat.grad = torch.cat(grads)
+        else:
+            torch.cat(grads, out=self.flat.grad)
 
     def adam_state(self, adam: torch.optim.Optimizer) -> dict[str, Any]:
         """Adam's ``state_dict`` as torch writes it for one entry a parameter."""
@@ -691,13 +696,11 @@ class RCNMPOptimizer(BaseOptimizer):
         for done in range(1, steps + 1):
             b = sample_batch(
                 trajs, rewards, t.batch_size, t.obs_max, t.n_targets, self.torch_rng, weights=w
-            )
+            ).to(self.device)
             if t.gradients == "fused":
-                total, nll, kl = loss_and_grad(
-                    self.model, b.to(self.device), t.beta, noise, self.horizon
-                )
+                total, nll, kl = loss_and_grad(self.model, b, t.beta, noise, self.horizon)
             else:
-                total, nll, kl = self.model.loss(b.to(self.device), t.beta, noise, self.horizon)
+                total, nll, kl = self.model.loss(b, t.beta, noise, self.horizon)
                 self.model.zero_grad(set_to_none=True)
                 total.backward()
             self._params.gather_grads()
