@@ -10,6 +10,10 @@ generation; every other case stayed bit-identical. The two via-point cases were 
 more when Adam came to step one flat tensor of all the parameters (``FlatParameters``): the same
 update, but a few numbers of some tensor sizes round by one unit in the last place the other way
 (moving them by 0.0002 and 0.027 by the third generation; the bottle cases stayed bit-identical).
+The four RC-NMP cases were recorded again when the training step came to run in numpy on a CPU
+(``rcnmp/numpy_step.py``): the same draws and formulas, other float32 rounding (sums in another
+order), which moved them by a mean of 0.0004 to 0.026 by the third generation; every other case
+stayed bit-identical.
 
 Bit-identity is asserted on the machine of the recording (``record.machine()``: CPU model and
 features, numpy and torch). Elsewhere floats are summed in another order: the numpy methods'

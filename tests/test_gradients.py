@@ -1,4 +1,5 @@
-"""The hand-derived training gradients (``rcnmp/gradients.py``) against autograd's."""
+"""The hand-derived training gradients against autograd's: the torch step (``rcnmp/gradients.py``)
+and the numpy step (``rcnmp/numpy_step.py``, the default on a CPU)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import rcnmp_opt  # noqa: F401  (registers the environments)
 from rcnmp_opt import RCNMPConfig, RCNMPOptimizer
 from rcnmp_opt.rcnmp.gradients import loss_and_grad
 from rcnmp_opt.rcnmp.model import RCNMP, TrainingBatch, init_weights, sample_batch
+from rcnmp_opt.rcnmp.numpy_step import NumpyStep
 from rcnmp_opt.rcnmp.optimizer import FlatParameters
 
 T, D = 60, 2
@@ -125,10 +127,11 @@ def _run(gradients: str, generations: int = 3) -> tuple[RCNMPOptimizer, list[np.
     return opt, proposed
 
 
-def test_an_optimizer_trains_the_same_network_either_way() -> None:
-    fused, fused_trajs = _run("fused")
+@pytest.mark.parametrize("by_hand", ["numpy", "fused"])
+def test_an_optimizer_trains_the_same_network_either_way(by_hand: str) -> None:
+    fused, fused_trajs = _run(by_hand)
     auto, auto_trajs = _run("autograd")
-    assert fused.config.training.gradients == "fused"
+    assert fused.config.training.gradients == by_hand
     assert fused.trained_steps == auto.trained_steps > 0
     np.testing.assert_array_equal(fused_trajs[0], auto_trajs[0])  # before any training
     # rounding apart, the same weights: Adam's division by a gradient's running size moves a
@@ -142,9 +145,9 @@ def test_an_optimizer_trains_the_same_network_either_way() -> None:
         assert float(np.abs(a - b).mean()) < 1e-3
 
 
-def test_the_default_is_fused_and_a_bad_choice_names_the_choices() -> None:
-    assert RCNMPConfig().training.gradients == "fused"
-    assert RCNMPConfig.preset("paper").training.gradients == "fused"
+def test_the_default_is_numpy_and_a_bad_choice_names_the_choices() -> None:
+    assert RCNMPConfig().training.gradients == "numpy"
+    assert RCNMPConfig.preset("paper").training.gradients == "numpy"
     with pytest.raises(ValueError, match="autograd"):
         RCNMPConfig(train_gradients="numeric")
 
@@ -201,3 +204,113 @@ def test_an_adam_state_that_does_not_fit_is_refused_by_name() -> None:
     del state["state"][1]
     with pytest.raises(ValueError, match="parameters' moments"):
         flat.flat_adam_state(state)
+
+
+# ---------------------------------------------------------------- the numpy step
+N = 30
+"""Buffer entries of the numpy step's tests."""
+
+
+def _data() -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(2)
+    trajs = (rng.standard_normal((N, T, D)).cumsum(1) * 0.1).astype(np.float64)
+    return trajs, rng.random(N).astype(np.float32)
+
+
+def _compare(kwargs: dict[str, Any], weights: torch.Tensor | None, obs_max: int, n_targets: int):
+    """The autograd loss and gradients of the batch ``sample_batch`` draws, and the numpy
+    step's from a generator in the same state."""
+    trajs, rewards = _data()
+    model = _model(kwargs)
+    flat = FlatParameters(model)
+    step = NumpyStep(model, flat.grad_arrays(), trajs, rewards, weights, 12, obs_max, n_targets)
+    g_auto, g_np = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    batch = sample_batch(
+        torch.as_tensor(trajs, dtype=torch.float32), torch.as_tensor(rewards), 12, obs_max,
+        n_targets, g_auto, weights=weights,
+    )  # fmt: skip
+    model.zero_grad(set_to_none=True)
+    losses = model.loss(batch, 0.3, g_auto, T)
+    losses[0].backward()
+    want_loss = [float(x.detach()) for x in losses]
+    want = [p.grad.clone() for p in model.parameters()]  # type: ignore[union-attr]
+    got_loss = step(g_np, 0.3)
+    got = [g.clone() for g in flat.flat.grad.split(flat.sizes)]  # type: ignore[union-attr]
+    return model, (want_loss, want, g_auto), (got_loss, got, g_np)
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+@pytest.mark.parametrize("weighted", [False, True])
+def test_the_numpy_step_matches_autograd_on_the_same_draws(variant: str, weighted: bool) -> None:
+    weights = torch.linspace(0.1, 1.0, N) if weighted else None
+    model, (want_loss, want, g_auto), (got_loss, got, g_np) = _compare(
+        VARIANTS[variant], weights, obs_max=5, n_targets=16
+    )
+    np.testing.assert_allclose(got_loss, want_loss, rtol=1e-5, atol=1e-6)
+    for (name, _), w, g in zip(model.named_parameters(), want, got, strict=True):
+        scale = float(w.abs().max()) + 1e-12
+        err = float((g.reshape(w.shape) - w).abs().max())
+        assert err <= 1e-5 * scale, f"{name}: off by {err:.3g} of {scale:.3g}"
+    # the same draws in the same order: both generators end in the same state
+    assert torch.equal(torch.rand(4, generator=g_auto), torch.rand(4, generator=g_np))
+
+
+@pytest.mark.parametrize("variant", ["rcnmp+ (basis decoder, reward bumps)", "time bumps"])
+def test_the_numpy_step_with_one_observation_and_every_target(variant: str) -> None:
+    _, (want_loss, want, _), (got_loss, got, _) = _compare(
+        VARIANTS[variant], None, obs_max=1, n_targets=T
+    )
+    np.testing.assert_allclose(got_loss, want_loss, rtol=1e-5, atol=1e-6)
+    for w, g in zip(want, got, strict=True):
+        assert float((g.reshape(w.shape) - w).abs().max()) <= 1e-5 * float(w.abs().max())
+
+
+def test_the_numpy_step_reads_the_weights_live() -> None:
+    """The step reads the weights through views: a change to the model changes its gradients
+    (a copy taken once would not), and the comparison above sees a 0.1 % error."""
+    trajs, rewards = _data()
+    model = _model(VARIANTS["paper (MLP of z, t, r)"])
+    flat = FlatParameters(model)
+    step = NumpyStep(model, flat.grad_arrays(), trajs, rewards, None, 12, 5, 16)
+    step(torch.Generator().manual_seed(5), 0.3)
+    before = flat.flat.grad.clone()  # type: ignore[union-attr]
+    with torch.no_grad():
+        model.encoder[2].weight.mul_(1.001)
+    step(torch.Generator().manual_seed(5), 0.3)
+    after = flat.flat.grad  # type: ignore[union-attr]
+    assert not torch.equal(before, after)
+    assert float((before - after).abs().max()) > 1e-5 * float(before.abs().max())
+
+
+def test_the_numpy_step_refuses_a_gradient_list_that_misses_a_parameter() -> None:
+    trajs, rewards = _data()
+    model = _model({})
+    flat = FlatParameters(model)
+    with pytest.raises(ValueError, match="one gradient a parameter"):
+        NumpyStep(model, flat.grad_arrays()[:-1], trajs, rewards, None, 12, 5, 16)
+
+
+def _tell(opt: RCNMPOptimizer, env: gym.Env) -> None:
+    cands = opt.ask()
+    rewards, info = env.unwrapped.score(np.stack([c.trajectory for c in cands]))
+    opt.tell(cands, rewards.tolist(), [{"success": bool(s)} for s in info["success"]])
+
+
+def test_a_deep_copy_of_the_optimizer_trains_its_own_network() -> None:
+    """A deep copy holds the parameters apart from its flat tensor; the copy's training binds
+    them again, so it trains the network it asks with, and the original is untouched."""
+    env = gym.make("rcnmp/BottlePassing2D-v0")
+    opt = RCNMPOptimizer.from_env(
+        env, seed=0, population_size=8, train_steps_first=30, train_steps=20
+    )
+    _tell(opt, env)
+    twin = copy.deepcopy(opt)
+    before = {k: v.clone() for k, v in twin.model.state_dict().items()}
+    _tell(twin, env)
+    moved = [k for k, v in twin.model.state_dict().items() if not torch.equal(v, before[k])]
+    assert len(moved) == len(before)  # every weight was trained
+    home = twin._params.flat.untyped_storage().data_ptr()
+    assert all(p.untyped_storage().data_ptr() == home for p in twin.model.parameters())
+    for k, v in opt.model.state_dict().items():
+        assert torch.equal(v, before[k]), k  # the original did not move
+    env.close()

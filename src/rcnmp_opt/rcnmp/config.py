@@ -147,8 +147,8 @@ class TrainingSettings(SettingsGroup):
     """Model raw trajectories ("none", paper) or deviations from the buffer's mean or best."""
     normalization_floor: float = 0.01
     """Smallest spread that normalization divides by, in ``units``."""
-    gradients: Literal["fused", "autograd"] = "fused"
-    """The loss's gradients derived by hand in one pass (rcnmp/gradients.py) or by autograd."""
+    gradients: Literal["numpy", "fused", "autograd"] = "numpy"
+    """Gradients by hand in numpy (on a GPU: in torch), by hand in torch, or by autograd."""
 
     def __post_init__(self) -> None:
         check_number(self, "beta")
@@ -166,7 +166,7 @@ class TrainingSettings(SettingsGroup):
         check_fraction(self, "elite_share")
         check_choice(self, "normalization", NORMALIZATIONS)
         check_number(self, "normalization_floor", positive=True)
-        check_choice(self, "gradients", ("fused", "autograd"))
+        check_choice(self, "gradients", ("numpy", "fused", "autograd"))
 
     def steps_after(self, generation: int, first: bool = False) -> int:
         """Adam steps of the training after generation ``generation`` (0-based) completes;

@@ -42,11 +42,12 @@ from rcnmp_opt.core.optimizer import (
     Proposal,
     check_torch_optimizer_state,
 )
-from rcnmp_opt.core.threads import torch_threads
+from rcnmp_opt.core.threads import blas_threads, torch_threads
 from rcnmp_opt.core.torch_safety import avoid_llvm_clash
 from rcnmp_opt.rcnmp.config import RCNMPConfig
 from rcnmp_opt.rcnmp.gradients import loss_and_grad
 from rcnmp_opt.rcnmp.model import RCNMP, init_weights, sample_batch
+from rcnmp_opt.rcnmp.numpy_step import NumpyStep
 from rcnmp_opt.rcnmp.operators import crossover_latents, draw_cuts, smooth_noise
 from rcnmp_opt.rcnmp.refine import REFINEMENTS
 from rcnmp_opt.rcnmp.replay import ReplayBuffer
@@ -151,8 +152,21 @@ class FlatParameters:
             flat = torch.cat([p.detach().reshape(-1) for p in self.params])
         self.flat = torch.nn.Parameter(flat)
         self.sizes = [p.numel() for p in self.params]
+        self._views()
+
+    def _views(self) -> None:
         for p, view in zip(self.params, self.flat.data.split(self.sizes), strict=True):
             p.data = view.view_as(p)
+
+    def bind(self) -> None:
+        """Make the parameters views of :attr:`flat` again where they are not (a deep copy or a
+        pickle copies them apart), with their current values; else nothing."""
+        home = self.flat.untyped_storage().data_ptr()
+        if all(p.untyped_storage().data_ptr() == home for p in self.params):
+            return
+        with torch.no_grad():
+            torch.cat([p.detach().reshape(-1) for p in self.params], out=self.flat.data)
+        self._views()
 
     def gather_grads(self) -> None:
         """``flat.grad``: the parameters' gradients, end to end (one copy, into the same tensor
@@ -162,6 +176,19 @@ class FlatParameters:
             self.flat.grad = torch.cat(grads)
         else:
             torch.cat(grads, out=self.flat.grad)
+
+    def grad_arrays(self) -> list[np.ndarray]:
+        """Numpy views of ``flat.grad`` (made, as zeros, if missing), one a parameter, in the
+        parameters' order and shapes: what :class:`~rcnmp_opt.rcnmp.numpy_step.NumpyStep`
+        writes into, so that no gather is needed (CPU only)."""
+        if self.flat.grad is None:
+            self.flat.grad = torch.zeros_like(self.flat)
+        grad = self.flat.grad.numpy()
+        bounds = np.cumsum([0, *self.sizes])
+        return [
+            grad[a:b].reshape(p.shape)
+            for a, b, p in zip(bounds[:-1], bounds[1:], self.params, strict=True)
+        ]
 
     def adam_state(self, adam: torch.optim.Optimizer) -> dict[str, Any]:
         """Adam's ``state_dict`` as torch writes it for one entry a parameter."""
@@ -679,6 +706,7 @@ class RCNMPOptimizer(BaseOptimizer):
         (``"absolute"``, nats a point: a Gaussian NLL's offset depends on the data's scale, its
         differences do not); windows, since one mini-batch's loss is noisy."""
         t = self.config.training
+        self._params.bind()
         trajs_np = self.buffer.trajectories
         if self.normalizer.active:
             self.normalizer.fit(trajs_np, self.buffer.best_index())
@@ -688,39 +716,54 @@ class RCNMPOptimizer(BaseOptimizer):
         weights = self.training_weights()
         w = None if weights is None else torch.as_tensor(weights, dtype=torch.float32)
         noise = self.torch_rng if self.device.type == "cpu" else None
-        self.model.train()
-        total = nll = kl = torch.zeros(())
-        window = torch.zeros(())
-        previous: float | None = None
-        done = 0
-        for done in range(1, steps + 1):
+        numpy_step = None
+        if t.gradients == "numpy" and self.device.type == "cpu":  # rcnmp/numpy_step.py
+            numpy_step = NumpyStep(
+                self.model, self._params.grad_arrays(), np.asarray(trajs_np), rewards.numpy(),
+                w, t.batch_size, t.obs_max, t.n_targets,
+            )  # fmt: skip
+
+        def step() -> tuple[Any, Any, Any]:
+            """One step's batch and gradient, on ``flat.grad``; its (total, nll, kl) losses."""
+            if numpy_step is not None:
+                return numpy_step(self.torch_rng, t.beta)
             b = sample_batch(
                 trajs, rewards, t.batch_size, t.obs_max, t.n_targets, self.torch_rng, weights=w
             ).to(self.device)
-            if t.gradients == "fused":
-                total, nll, kl = loss_and_grad(self.model, b, t.beta, noise, self.horizon)
+            if t.gradients != "autograd":  # by hand, in torch
+                out = loss_and_grad(self.model, b, t.beta, noise, self.horizon)
             else:
-                total, nll, kl = self.model.loss(b, t.beta, noise, self.horizon)
+                out = self.model.loss(b, t.beta, noise, self.horizon)
                 self.model.zero_grad(set_to_none=True)
-                total.backward()
+                out[0].backward()
             self._params.gather_grads()
-            self._adam.step()
-            if FLUSH_EVERY and done % FLUSH_EVERY == 0:
-                flush_tiny_moments(self._adam)
-            if tolerance is None:
-                continue
-            window = window + total.detach()
-            if done % t.stop_window == 0:
-                mean = window.item() / t.stop_window
-                if previous is not None and window_stalled(
-                    previous, mean, tolerance, t.stop_measure
-                ):
-                    break
-                previous, window = mean, torch.zeros(())
+            return out[0].detach(), out[1].detach(), out[2].detach()
+
+        self.model.train()
+        losses = (0.0, 0.0, 0.0)
+        window: Any = 0.0
+        previous: float | None = None
+        done = 0
+        with blas_threads(self.config.num_threads):
+            for done in range(1, steps + 1):
+                losses = step()
+                self._adam.step()
+                if FLUSH_EVERY and done % FLUSH_EVERY == 0:
+                    flush_tiny_moments(self._adam)
+                if tolerance is None:
+                    continue
+                window = window + losses[0]
+                if done % t.stop_window == 0:
+                    mean = float(window) / t.stop_window
+                    if previous is not None and window_stalled(
+                        previous, mean, tolerance, t.stop_measure
+                    ):
+                        break
+                    previous, window = mean, 0.0
         self.model.eval()
         self.trained_steps += done
         self.last_train_steps = done
-        self.last_loss = {"loss": total.item(), "nll": nll.item(), "kl": kl.item()}
+        self.last_loss = dict(zip(("loss", "nll", "kl"), map(float, losses), strict=True))
 
     def _credit_local_search(self, batch: list[Evaluation]) -> None:
         """``refine_share="credit"``: the share grows when the generation's best came from the
