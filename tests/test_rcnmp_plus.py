@@ -13,7 +13,7 @@ import torch
 from rcnmp_opt import RCNMPConfig, RCNMPOptimizer
 from rcnmp_opt.rcnmp.diagnostics import conditional_fidelity
 from rcnmp_opt.rcnmp.model import RCNMP, sample_batch
-from rcnmp_opt.rcnmp.optimizer import LOCAL_ORIGIN
+from rcnmp_opt.rcnmp.optimizer import LOCAL_ORIGIN, RESTART_ORIGIN
 from rcnmp_opt.rcnmp.replay import ReplayBuffer
 
 TINY = dict(encoder_layers=(32, 16), decoder_layers=(32,), latent_dim=4)
@@ -1135,3 +1135,52 @@ def test_local_mutations_can_stop_at_the_first_success() -> None:
         assert counts == ([0, 2, 2, 2] if name == "end" else [0, 2, 0, 0]), (name, counts)
     with pytest.raises(ValueError, match="local_until"):
         RCNMPConfig(local_until="never")
+
+
+def _restart_run(success_in: int | None, **settings: Any) -> tuple[RCNMPOptimizer, list[list[Any]]]:
+    """Six generations on a cheap 1-D objective; one rollout succeeds in generation
+    ``success_in`` (None: never). Returns the optimizer and each generation's candidates."""
+    opt = RCNMPOptimizer(
+        np.zeros((T, 1)), seed=5, population_size=12, train_steps=5, train_steps_first=5,
+        refine_fraction=0.0, **TINY, **settings,
+    )  # fmt: skip
+    target = np.sin(np.linspace(0, 3, T))[:, None]
+    generations = []
+    for g in range(6):
+        cands = opt.ask()
+        generations.append(cands)
+        rewards = [-float(np.abs(c.trajectory - target).mean()) for c in cands]
+        opt.tell(cands, rewards, [{"success": g == success_in and k == 0} for k in range(12)])
+    return opt, generations
+
+
+def test_restart_draws_come_before_the_first_success_from_their_generation_on() -> None:
+    for success_in, want in ((None, [0, 0, 3, 3, 3, 3]), (3, [0, 0, 3, 3, 0, 0])):
+        _, generations = _restart_run(success_in, restart_draws=3, restart_after=2)
+        counts = [[c.origin for c in cands].count(RESTART_ORIGIN) for cands in generations]
+        assert counts == want, (success_in, counts)
+        assert all(len(cands) == 12 for cands in generations)
+    # drawn as the first population's variants: around the initial trajectory, at its spread
+    _, generations = _restart_run(None, restart_draws=6, restart_after=1)
+    first = np.stack([c.trajectory for c in generations[0] if c.origin == "init+mutation"])
+    fresh = np.stack(
+        [c.trajectory for g in generations[1:] for c in g if c.origin == RESTART_ORIGIN]
+    )
+    assert len(fresh) == 30
+    ratio = float(np.std(fresh) / np.std(first))
+    assert 0.7 < ratio < 1.4, ratio
+    assert abs(float(fresh.mean())) < 0.5 * float(np.std(fresh))  # centred on zeros, not the best
+
+
+def test_restart_draws_are_not_judged_by_the_step_size_and_are_off_by_default() -> None:
+    opt, _ = _restart_run(None, restart_draws=3, restart_after=1)
+    cands = opt.ask()
+    sigma = opt.step_size.sigma
+    opt.tell(cands, [1e6 if c.origin == RESTART_ORIGIN else -1e6 for c in cands])
+    assert opt.step_size.success_rate == 0.0 and opt.step_size.sigma < sigma
+    plain, generations = _restart_run(None)
+    assert plain.config.population.restart_draws == 0
+    assert all(c.origin != RESTART_ORIGIN for cands in generations for c in cands)
+    for bad in ({"restart_draws": -1}, {"restart_after": 0}, {"restart_draws": 1.5}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            RCNMPConfig(**bad)

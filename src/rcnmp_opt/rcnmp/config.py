@@ -232,6 +232,10 @@ class PopulationSettings(SettingsGroup):
     """The time scale of a local mutation's window, a share of the horizon (> 0)."""
     local_until: Literal["end", "success"] = "end"
     """Local mutations in every generation, or only until a told rollout reported success."""
+    restart_draws: int = 0
+    """Candidates a generation drawn afresh as the first population's, until a success (0: none)."""
+    restart_after: int = 3
+    """The first generation (0-based) with restart_draws, if no told rollout has succeeded yet."""
 
     def __post_init__(self) -> None:
         check_choice(self, "latents", LATENT_SAMPLERS)
@@ -240,6 +244,8 @@ class PopulationSettings(SettingsGroup):
         check_int(self, "local_mutations", 0)
         check_number(self, "local_width", positive=True)
         check_choice(self, "local_until", ("end", "success"))
+        check_int(self, "restart_draws", 0)
+        check_int(self, "restart_after", 1)
         check_fraction(self, "momentum")
         check_number(self, "elite_scale")
         check_choice(self, "elite_adaptation", ("fixed", "step_size"))

@@ -86,6 +86,9 @@ LOCAL_ORIGIN = "best+local"
 """The origin of the best mutated in one stretch of time (``population.local_mutations``)."""
 LOCAL_GAIN = 2.0
 """A local mutation's noise at its window's centre, as a multiple of the mutation's scale."""
+RESTART_ORIGIN = "init+restart"
+"""The origin of the candidates drawn afresh as the first population's variants
+(``population.restart_draws``)."""
 SHIFTED_ORIGIN = "shifted"
 """The origin of the decoded samples shifted along the best's last move (``momentum_share``)."""
 
@@ -380,7 +383,10 @@ class RCNMPOptimizer(BaseOptimizer):
         n_local = (
             max(0, min(p.local_mutations, n - n_refine - n_drift - n_blend - 1)) if local else 0
         )
-        n_model = n - n_refine - n_drift - n_blend - n_local
+        restart = not self.succeeded and self.generation >= p.restart_after
+        n_restart = max(0, min(p.restart_draws, n - n_refine - n_drift - n_blend - n_local - 1))
+        n_restart = n_restart if restart else 0
+        n_model = n - n_refine - n_drift - n_blend - n_local - n_restart
         n_cross = (
             int(n_model * p.crossover_fraction) // 2 * 2 if p.crossover and n_model >= 2 else 0
         )
@@ -423,6 +429,9 @@ class RCNMPOptimizer(BaseOptimizer):
         if n_local:
             trajs = np.concatenate([trajs, self._local_mutations(n_local)])
             origins += [LOCAL_ORIGIN] * n_local
+        if n_restart:  # off a plateau before the first success: the first population's spread
+            trajs = np.concatenate([trajs, self._first_variants(n_restart)])
+            origins += [RESTART_ORIGIN] * n_restart
         return [Proposal(t, o) for t, o in zip(trajs, origins, strict=True)]
 
     def _local_mutations(self, n: int) -> np.ndarray:
@@ -501,18 +510,23 @@ class RCNMPOptimizer(BaseOptimizer):
         mutations under the RC-NMP+ settings; with ``initial_noise_spread``, each variant at its
         own scale)."""
         init = self.initial_trajectories
-        m = self.config.mutation
         k = min(n, len(init))
-        sigma: float | np.ndarray = m.scheduled(0) if m.initial_sigma is None else m.initial_sigma
         props = [Proposal(init[i], "init") for i in range(k)]
         if n > k:
-            base = init[np.arange(n - k) % len(init)]
-            if m.initial_spread > 1:  # scales log-evenly over the spread, in random order
-                ladder = m.initial_spread ** np.linspace(-1.0, 1.0, n - k)
-                sigma = sigma * self.rng.permutation(ladder)
-            noisy = base + self.noise(n - k, sigma, m.initial_knots)
-            props += [Proposal(t, "init+mutation") for t in noisy]
+            props += [Proposal(t, "init+mutation") for t in self._first_variants(n - k)]
         return props
+
+    def _first_variants(self, n: int) -> np.ndarray:
+        """``n`` noisy variants (n, T, d) of the initial trajectories, in turn, as the first
+        population draws them (``initial_noise``, ``initial_knots``, ``initial_noise_spread``)."""
+        init = self.initial_trajectories
+        m = self.config.mutation
+        sigma: float | np.ndarray = m.scheduled(0) if m.initial_sigma is None else m.initial_sigma
+        base = init[np.arange(n) % len(init)]
+        if m.initial_spread > 1:  # scales log-evenly over the spread, in random order
+            ladder = m.initial_spread ** np.linspace(-1.0, 1.0, n)
+            sigma = sigma * self.rng.permutation(ladder)
+        return base + self.noise(n, sigma, m.initial_knots)
 
     def _crossover(self, z: torch.Tensor) -> np.ndarray:
         """Children (2m, T, d) of the latent pairs ``z[:m]``, ``z[m:]``: each decoded with the
@@ -903,8 +917,11 @@ def _doubled_or_halved(step: float, won: bool) -> float:
 
 def _from_model(e: Evaluation) -> bool:
     """Whether a told candidate came from the model (not the local search, the drift, the
-    sub-goal blends or the local mutations): the candidates the step-size rule judges."""
-    return e.candidate.origin not in (REFINE_ORIGIN, DRIFT_ORIGIN, BLEND_ORIGIN, LOCAL_ORIGIN)
+    sub-goal blends, the local mutations or the restart draws): the candidates the step-size rule
+    judges."""
+    return e.candidate.origin not in (
+        REFINE_ORIGIN, DRIFT_ORIGIN, BLEND_ORIGIN, LOCAL_ORIGIN, RESTART_ORIGIN
+    )  # fmt: skip
 
 
 NOISE_TO_BOX = (0.005, 0.5)
