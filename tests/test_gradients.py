@@ -297,8 +297,8 @@ def _tell(opt: RCNMPOptimizer, env: gym.Env) -> None:
 
 
 def test_a_deep_copy_of_the_optimizer_trains_its_own_network() -> None:
-    """A deep copy holds the parameters apart from its flat tensor; the copy's training binds
-    them again, so it trains the network it asks with, and the original is untouched."""
+    """A deep copy would hold the parameters apart from its flat tensor; the copy binds them
+    again, so it trains the network it asks with, and the original is untouched."""
     env = gym.make("rcnmp/BottlePassing2D-v0")
     opt = RCNMPOptimizer.from_env(
         env, seed=0, population_size=8, train_steps_first=30, train_steps=20

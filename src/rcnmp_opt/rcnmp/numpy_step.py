@@ -167,9 +167,8 @@ class NumpyStep:
         share = (1.0 / count).astype(np.float32)[:, None]  # each observation's weight in its mean
         starts = np.cumsum(count) - count
         pooled = np.add.reduceat(enc[-1], starts, axis=0) * share
-        (w_mu, b_mu, *_), (w_lv, b_lv, *_) = self.heads
-        mu = pooled @ w_mu.T + b_mu
-        logvar = pooled @ w_lv.T + b_lv
+        heads = [_forward([head], pooled, relu_last=False) for head in self.heads]
+        mu, logvar = (acts[-1] for acts in heads)
         eps = torch.randn((B, L), generator=generator).numpy()
         std_z = np.exp(0.5 * logvar)
         z = mu + std_z * eps
@@ -214,10 +213,9 @@ class NumpyStep:
             d_z = d_in[:, :L].reshape(B, n_t, L).sum(1)
         d_mu = d_z + np.float32(beta / B) * mu
         d_logvar = d_z * eps * (0.5 * std_z) + np.float32(0.5 * beta / B) * (var_z - 1.0)
-        d_pooled = np.zeros_like(pooled)
-        for (weight, _, d_weight, d_bias), grad in zip(self.heads, (d_mu, d_logvar), strict=True):
-            np.matmul(grad.T, pooled, out=d_weight)
-            grad.sum(0, out=d_bias)
-            d_pooled += grad @ weight
+        d_pooled = sum(
+            _backward([head], acts, grad, relu_last=False)
+            for head, acts, grad in zip(self.heads, heads, (d_mu, d_logvar), strict=True)
+        )
         _backward(self.encoder, enc, np.repeat(d_pooled * share, count, axis=0), True, False)
         return nll + beta * kl, nll, kl

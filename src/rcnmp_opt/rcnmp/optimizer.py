@@ -161,12 +161,11 @@ class FlatParameters:
         for p, view in zip(self.params, self.flat.data.split(self.sizes), strict=True):
             p.data = view.view_as(p)
 
-    def bind(self) -> None:
-        """Make the parameters views of :attr:`flat` again where they are not (a deep copy or a
-        pickle copies them apart), with their current values; else nothing."""
-        home = self.flat.untyped_storage().data_ptr()
-        if all(p.untyped_storage().data_ptr() == home for p in self.params):
-            return
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """A deep copy or an unpickled copy: its parameters arrive as tensors of their own (each
+        copied apart from :attr:`flat`), so they are made views of the copy's flat tensor again,
+        with their values; else the copy's Adam would step a tensor its network does not read."""
+        self.__dict__.update(state)
         with torch.no_grad():
             torch.cat([p.detach().reshape(-1) for p in self.params], out=self.flat.data)
         self._views()
@@ -186,12 +185,8 @@ class FlatParameters:
         writes into, so that no gather is needed (CPU only)."""
         if self.flat.grad is None:
             self.flat.grad = torch.zeros_like(self.flat)
-        grad = self.flat.grad.numpy()
-        bounds = np.cumsum([0, *self.sizes])
-        return [
-            grad[a:b].reshape(p.shape)
-            for a, b, p in zip(bounds[:-1], bounds[1:], self.params, strict=True)
-        ]
+        parts = self.flat.grad.split(self.sizes)
+        return [g.view_as(p).numpy() for g, p in zip(parts, self.params, strict=True)]
 
     def adam_state(self, adam: torch.optim.Optimizer) -> dict[str, Any]:
         """Adam's ``state_dict`` as torch writes it for one entry a parameter."""
@@ -384,8 +379,11 @@ class RCNMPOptimizer(BaseOptimizer):
             max(0, min(p.local_mutations, n - n_refine - n_drift - n_blend - 1)) if local else 0
         )
         restart = not self.succeeded and self.generation >= p.restart_after
-        n_restart = max(0, min(p.restart_draws, n - n_refine - n_drift - n_blend - n_local - 1))
-        n_restart = n_restart if restart else 0
+        n_restart = (
+            max(0, min(p.restart_draws, n - n_refine - n_drift - n_blend - n_local - 1))
+            if restart
+            else 0
+        )
         n_model = n - n_refine - n_drift - n_blend - n_local - n_restart
         n_cross = (
             int(n_model * p.crossover_fraction) // 2 * 2 if p.crossover and n_model >= 2 else 0
@@ -720,7 +718,6 @@ class RCNMPOptimizer(BaseOptimizer):
         (``"absolute"``, nats a point: a Gaussian NLL's offset depends on the data's scale, its
         differences do not); windows, since one mini-batch's loss is noisy."""
         t = self.config.training
-        self._params.bind()
         trajs_np = self.buffer.trajectories
         if self.normalizer.active:
             self.normalizer.fit(trajs_np, self.buffer.best_index())
@@ -733,7 +730,7 @@ class RCNMPOptimizer(BaseOptimizer):
         numpy_step = None
         if t.gradients == "numpy" and self.device.type == "cpu":  # rcnmp/numpy_step.py
             numpy_step = NumpyStep(
-                self.model, self._params.grad_arrays(), np.asarray(trajs_np), rewards.numpy(),
+                self.model, self._params.grad_arrays(), trajs.numpy(), rewards.numpy(),
                 w, t.batch_size, t.obs_max, t.n_targets,
             )  # fmt: skip
 
