@@ -410,3 +410,33 @@ def test_summaries_say_how_many_reused_runs_another_machine_made(capsys, tmp_pat
     (row,) = common.run_jobs([("k", job)], describe=describe)
     assert row["reused"] and row["machine"] == "cpu X"
     assert "(reused, made on another machine: cpu X)" in capsys.readouterr().out
+
+
+def test_the_miss_rate_runs_tuned_settings_on_seeds_no_split_uses() -> None:
+    miss = benchmark_script("miss_rate")
+    assert miss.parse_seeds("300-302") == (300, 301, 302)
+    assert miss.parse_seeds("305,399") == (305, 399)
+    for used in ("1005", "99-101", "210", "0-3"):  # test, tuning, screening, test
+        with pytest.raises(SystemExit, match="avoid"):
+            miss.parse_seeds(used)
+    with pytest.raises(SystemExit, match="FIRST-LAST"):
+        miss.parse_seeds("three")
+    assert not set(miss.PROBE) & {100, 101, 102, 103, 1000, 5, 200, 219}
+    # each method's tuned settings as the protocol chose them, and the --set line made absolute
+    lines = miss.lines_of("arm_via_points", ["cmaes", "rcnmp"], {"mutation_sigma": ("rel", 0.1)})
+    tuned = tomllib.loads((ROOT / "benchmarks/tuned/arm_via_points.toml").read_text())
+    assert lines["CMA-ES tuned"] == ("cmaes", tuned["cmaes"]["settings"])
+    assert lines["CMA-ES tuned"][1]["n_basis"] == 5
+    method, settings = lines["RC-NMP+ defaults, mutation_sigma=('rel', 0.1)"]
+    assert method == "rcnmp" and settings == {"mutation_sigma": pytest.approx(0.2 * math.pi)}
+    # a run without a first success is a miss, and the passing runs' figures leave it out
+    rows = [
+        {"seed": 300, "first_success": 10, "best_reward": -0.1},
+        {"seed": 301, "first_success": None, "best_reward": -2.1},
+        {"seed": 302, "first_success": 30, "best_reward": -0.3},
+    ]
+    s = miss.summarize(rows)
+    assert s["runs"] == 3 and s["missed"] == [301] and s["median_first"] == 20
+    assert s["best"][0] == pytest.approx(-2.5 / 3) and s["best_passed"][0] == pytest.approx(-0.2)
+    table = miss.markdown("arm_via_points", {"x": s}, "header")
+    assert "| x | 3 | 1 (301) | 20 |" in table

@@ -1137,31 +1137,39 @@ def test_local_mutations_can_stop_at_the_first_success() -> None:
         RCNMPConfig(local_until="never")
 
 
-def _restart_run(success_in: int | None, **settings: Any) -> tuple[RCNMPOptimizer, list[list[Any]]]:
-    """Six generations on a cheap 1-D objective; one rollout succeeds in generation
-    ``success_in`` (None: never). Returns the optimizer and each generation's candidates."""
+def _restart_run(
+    success_in: int | None, reward: Any = None, generations: int = 6, **settings: Any
+) -> tuple[RCNMPOptimizer, list[list[Any]]]:
+    """Six generations on a cheap 1-D objective (or ``reward(generation, k)`` of the k-th
+    candidate); one rollout succeeds in generation ``success_in`` (None: never). Returns the
+    optimizer and each generation's candidates."""
     opt = RCNMPOptimizer(
         np.zeros((T, 1)), seed=5, population_size=12, train_steps=5, train_steps_first=5,
         refine_fraction=0.0, **TINY, **settings,
     )  # fmt: skip
     target = np.sin(np.linspace(0, 3, T))[:, None]
-    generations = []
-    for g in range(6):
+    told = []
+    for g in range(generations):
         cands = opt.ask()
-        generations.append(cands)
-        rewards = [-float(np.abs(c.trajectory - target).mean()) for c in cands]
+        told.append(cands)
+        rewards = [
+            -float(np.abs(c.trajectory - target).mean()) if reward is None else reward(g, k)
+            for k, c in enumerate(cands)
+        ]
         opt.tell(cands, rewards, [{"success": g == success_in and k == 0} for k in range(12)])
-    return opt, generations
+    return opt, told
 
 
 def test_restart_draws_come_before_the_first_success_from_their_generation_on() -> None:
     for success_in, want in ((None, [0, 0, 3, 3, 3, 3]), (3, [0, 0, 3, 3, 0, 0])):
-        _, generations = _restart_run(success_in, restart_draws=3, restart_after=2)
+        _, generations = _restart_run(
+            success_in, restart_draws=3, restart_after=2, restart_gain=None
+        )
         counts = [[c.origin for c in cands].count(RESTART_ORIGIN) for cands in generations]
         assert counts == want, (success_in, counts)
         assert all(len(cands) == 12 for cands in generations)
     # drawn as the first population's variants: around the initial trajectory, at its spread
-    _, generations = _restart_run(None, restart_draws=6, restart_after=1)
+    _, generations = _restart_run(None, restart_draws=6, restart_after=1, restart_gain=None)
     first = np.stack([c.trajectory for c in generations[0] if c.origin == "init+mutation"])
     fresh = np.stack(
         [c.trajectory for g in generations[1:] for c in g if c.origin == RESTART_ORIGIN]
@@ -1173,7 +1181,7 @@ def test_restart_draws_come_before_the_first_success_from_their_generation_on() 
 
 
 def test_restart_draws_are_not_judged_by_the_step_size_and_are_off_by_default() -> None:
-    opt, _ = _restart_run(None, restart_draws=3, restart_after=1)
+    opt, _ = _restart_run(None, restart_draws=3, restart_after=1, restart_gain=None)
     cands = opt.ask()
     sigma = opt.step_size.sigma
     opt.tell(cands, [1e6 if c.origin == RESTART_ORIGIN else -1e6 for c in cands])
@@ -1181,6 +1189,39 @@ def test_restart_draws_are_not_judged_by_the_step_size_and_are_off_by_default() 
     plain, generations = _restart_run(None)
     assert plain.config.population.restart_draws == 0
     assert all(c.origin != RESTART_ORIGIN for cands in generations for c in cands)
-    for bad in ({"restart_draws": -1}, {"restart_after": 0}, {"restart_draws": 1.5}):
+    bad_values = (
+        {"restart_draws": -1}, {"restart_after": 0}, {"restart_draws": 1.5},
+        {"restart_gain": -0.1}, {"restart_gain": "small"},
+    )  # fmt: skip
+    for bad in bad_values:
         with pytest.raises(ValueError, match=next(iter(bad))):
             RCNMPConfig(**bad)
+
+
+def test_restart_draws_wait_for_a_plateau_of_the_best() -> None:
+    def count(opt_generations: list[list[Any]]) -> list[int]:
+        return [[c.origin for c in cands].count(RESTART_ORIGIN) for cands in opt_generations]
+
+    # rewards 0..11 in the first generation (mean 5.5); afterwards the best is 11 + the gain a
+    # generation, so the best's lead over the first mean grows and 3 generations gain 3 * step
+    def climbing(step: float) -> Any:
+        return lambda g, k: float(k) if g == 0 else 11.0 + step * g - 0.1 * k
+
+    settings = {"restart_draws": 3, "restart_after": 3, "generations": 8}
+    # flat from the first generation on: a plateau from the first generation it can be judged
+    opt, told = _restart_run(None, reward=climbing(0.0), **settings)
+    assert count(told) == [0, 0, 0, 0, 3, 3, 3, 3]
+    assert opt.best_trace == [11.0] * 8 and opt.first_mean == pytest.approx(5.5)
+    # a steady climb of 1 a generation: 3 gained against 1 % of a lead of 9 or more: no draws
+    _, told = _restart_run(None, reward=climbing(1.0), **settings)
+    assert count(told) == [0] * 8
+    # a slow climb, 0.01 a generation: 0.03 gained, under 1 % of a lead of 5.5 and more: draws
+    _, told = _restart_run(None, reward=climbing(0.01), **settings)
+    assert count(told) == [0, 0, 0, 0, 3, 3, 3, 3]
+    # the share is the option: at 0.1 % the slow climb is a climb
+    _, told = _restart_run(None, reward=climbing(0.01), restart_gain=0.001, **settings)
+    assert count(told) == [0] * 8
+    # the trace and the first mean survive a checkpoint
+    clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **opt.state_dict()["config"])
+    clone.load_state_dict(opt.state_dict())
+    assert clone.best_trace == opt.best_trace and clone.first_mean == opt.first_mean

@@ -235,7 +235,9 @@ class PopulationSettings(SettingsGroup):
     restart_draws: int = 0
     """Candidates a generation drawn afresh as the first population's, until a success (0: none)."""
     restart_after: int = 3
-    """The first generation (0-based) with restart_draws, if no told rollout has succeeded yet."""
+    """The first generation (0-based) with restart_draws; also the span restart_gain looks over."""
+    restart_gain: float | None = 0.01
+    """Draw only while the best gained at most this share of its lead over generation 0's mean."""
 
     def __post_init__(self) -> None:
         check_choice(self, "latents", LATENT_SAMPLERS)
@@ -246,6 +248,7 @@ class PopulationSettings(SettingsGroup):
         check_choice(self, "local_until", ("end", "success"))
         check_int(self, "restart_draws", 0)
         check_int(self, "restart_after", 1)
+        check_number(self, "restart_gain", optional=True)
         check_fraction(self, "momentum")
         check_number(self, "elite_scale")
         check_choice(self, "elite_adaptation", ("fixed", "step_size"))

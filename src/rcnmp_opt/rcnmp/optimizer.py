@@ -339,6 +339,10 @@ class RCNMPOptimizer(BaseOptimizer):
         """The best reward of a told rollout with sub-goals."""
         self.succeeded = False
         """Whether a told rollout's info reported ``success`` (``refine_start="success"``)."""
+        self.best_trace: list[float] = []
+        """The best told reward after each told generation (``restart_gain``)."""
+        self.first_mean = -math.inf
+        """The mean reward of the first told generation's rollouts that did not fail."""
         self.trained_steps = 0
         """Adam steps taken so far."""
         self.last_train_steps = 0
@@ -378,7 +382,7 @@ class RCNMPOptimizer(BaseOptimizer):
         n_local = (
             max(0, min(p.local_mutations, n - n_refine - n_drift - n_blend - 1)) if local else 0
         )
-        restart = not self.succeeded and self.generation >= p.restart_after
+        restart = not self.succeeded and self.generation >= p.restart_after and self._on_plateau()
         n_restart = (
             max(0, min(p.restart_draws, n - n_refine - n_drift - n_blend - n_local - 1))
             if restart
@@ -431,6 +435,22 @@ class RCNMPOptimizer(BaseOptimizer):
             trajs = np.concatenate([trajs, self._first_variants(n_restart)])
             origins += [RESTART_ORIGIN] * n_restart
         return [Proposal(t, o) for t, o in zip(trajs, origins, strict=True)]
+
+    def _on_plateau(self) -> bool:
+        """Whether the best told reward gained at most ``population.restart_gain`` of its lead
+        over the first generation's mean in the last ``restart_after`` generations (always True
+        when the gain is None, never before that many generations were told after the first; a
+        best or mean that is not finite, all rollouts failed, counts as a plateau)."""
+        p = self.config.population
+        if p.restart_gain is None:
+            return True
+        trace, k = self.best_trace, p.restart_after
+        if len(trace) <= k:
+            return False
+        best, before = trace[-1], trace[-1 - k]
+        if not (math.isfinite(best) and math.isfinite(before) and math.isfinite(self.first_mean)):
+            return True
+        return best - before <= p.restart_gain * max(0.0, best - self.first_mean)
 
     def _local_mutations(self, n: int) -> np.ndarray:
         """``n`` trajectories (n, T, d): the buffer's best plus the mutation's smoothed noise
@@ -669,6 +689,10 @@ class RCNMPOptimizer(BaseOptimizer):
         )
         if improved and reference is not None:
             self.drift_from = reference
+        finite = [e.reward for e in batch if not e.failed and math.isfinite(e.reward)]
+        if not self.best_trace:
+            self.first_mean = float(np.mean(finite)) if finite else -math.inf
+        self.best_trace.append(max([*self.best_trace[-1:], *finite], default=-math.inf))
         model = [e.reward for e in batch if _from_model(e)]
         local = [e for e in batch if e.candidate.origin == REFINE_ORIGIN]
         drift = [e.reward for e in batch if e.candidate.origin == DRIFT_ORIGIN]
@@ -819,6 +843,8 @@ class RCNMPOptimizer(BaseOptimizer):
             **self.refinement.state_dict(),
             "stalled": self.stalled,
             "succeeded": self.succeeded,
+            "best_trace": list(self.best_trace),
+            "first_mean": None if math.isinf(self.first_mean) else self.first_mean,
             "refine_share": self.refine_share,
             "drift_step": self.drift_step,
             "momentum_step": self.momentum_step,
@@ -872,6 +898,9 @@ class RCNMPOptimizer(BaseOptimizer):
         self.refinement.load_state_dict(state)
         self.stalled = int(state.get("stalled", 0))
         self.succeeded = bool(state.get("succeeded", False))
+        self.best_trace = [float(b) for b in state.get("best_trace", [])]
+        first_mean = state.get("first_mean")
+        self.first_mean = -math.inf if first_mean is None else float(first_mean)
         self.refine_share = float(state.get("refine_share", self.config.population.refine_fraction))
         self.drift_step = float(state.get("drift_step", 1.0))
         self.momentum_step = float(state.get("momentum_step", 1.0))
