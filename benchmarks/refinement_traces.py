@@ -24,15 +24,23 @@ action range) runs RC-NMP+ with those settings instead of its defaults: the test
 of a candidate default already chosen on the tuning split (``summary-<name>.md``,
 ``traces-<name>.png``; the CMA-ES runs are shared).
 
+``--budget-scale K`` gives every run K times its family's budget (runs under
+``<out>/budget-x<K>/``, ``summary-budget-x<K>.md``): at ``K=2`` the table's "half the budget" is
+the protocol's budget, so it says whether a method that trails there catches up with more
+rollouts (a slower climb) or not (a worse basin).
+
     .venv/bin/python benchmarks/refinement_traces.py --jobs 2
     .venv/bin/python benchmarks/refinement_traces.py --families bottle_ur10 --instances 3
     .venv/bin/python benchmarks/refinement_traces.py --jobs 2 --set initial_knots=4 \
         --families bottle_passing,bottle_ur10,bottle_slalom,arm_via_points,open_loop_pusher
+    .venv/bin/python benchmarks/refinement_traces.py --jobs 2 --families open_loop_pusher \
+        --budget-scale 2
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from collections.abc import Sequence
@@ -41,6 +49,7 @@ from typing import Any
 
 import numpy as np
 from _common import (
+    Job,
     command_line,
     figure,
     machine_line,
@@ -165,6 +174,32 @@ def plot(
     return save_png(fig, path)
 
 
+def plan(
+    families: Sequence[str],
+    tuned_dir: Path,
+    candidate: dict[str, Any],
+    instances: int | None,
+    out: Path,
+    budget_scale: int = 1,
+) -> list[tuple[str, Job]]:
+    """``(family|method, job)`` for each family, method and test instance (the first
+    ``instances``); with a ``budget_scale`` other than 1, runs of that many times the family's
+    budget under ``out/budget-x<K>/`` (the protocol's budget's runs stay apart)."""
+    if budget_scale < 1:
+        raise SystemExit(f"--budget-scale must be a positive integer, got {budget_scale}")
+    if budget_scale != 1:
+        out = out / f"budget-x{budget_scale}"
+    jobs = []
+    for family in families:
+        f = FAMILIES[family]
+        f = dataclasses.replace(f, budget=f.budget * budget_scale)
+        for method in METHODS:
+            s = settings_of(family, method, tuned_dir, candidate)
+            for seed in f.test[:instances]:
+                jobs.append((f"{family}|{method}", _job(family, f, method, s, seed, _tag(s), out)))
+    return jobs
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--families", default=",".join(FAMILIES), help="families (default all)")
@@ -176,19 +211,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="RC-NMP+ settings"
     )
+    p.add_argument("--budget-scale", type=int, default=1, help="runs of K times the budget")
     args = p.parse_args(argv)
     candidate = parse_settings(args.set)
     families = names_in(args.families, FAMILIES, "families")
     if args.instances is not None and args.instances < 1:
         raise SystemExit(f"--instances must be a positive count, got {args.instances}")
-    out = Path(args.out)
-    jobs = []
-    for family in families:
-        f = FAMILIES[family]
-        for method in METHODS:
-            s = settings_of(family, method, Path(args.tuned), candidate)
-            for seed in f.test[: args.instances]:
-                jobs.append((f"{family}|{method}", _job(family, f, method, s, seed, _tag(s), out)))
+    scaled = args.budget_scale != 1
+    jobs = plan(families, Path(args.tuned), candidate, args.instances, Path(args.out),
+                args.budget_scale)  # fmt: skip
     print(f"{len(jobs)} runs on the test split of {len(families)} families", flush=True)
     start = time.perf_counter()
     rows = run_jobs(jobs, describe=_describe, parallel=args.jobs, keep=args.keep)
@@ -201,11 +232,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise SystemExit(f"{job.out}: a history without step sizes (made before they were "
                              "logged); run again without --keep")  # fmt: skip
         traces.setdefault(family, {}).setdefault(method, []).append(trace(history))
-    name = "-".join(a.replace("=", "-") for a in args.set)
+    name = "-".join(
+        [a.replace("=", "-") for a in args.set] + [f"budget-x{args.budget_scale}"] * scaled
+    )
     label = ", ".join(args.set) if args.set else "default"
     elsewhere = made_elsewhere(rows)  # reused runs another machine made, if any
     lines = [
-        f"# Refinement traces: RC-NMP+ ({label}) and CMA-ES (tuned) on the test split",
+        f"# Refinement traces: RC-NMP+ ({label}) and CMA-ES (tuned) on the test split"
+        + (f", {args.budget_scale} times the budget" if scaled else ""),
         "",
         f"`{command_line('refinement_traces.py', argv)}`: {len(rows)} runs, "
         f"{sum(not r['reused'] for r in rows)} run now, {wall / 60:.1f} min. {machine_line()}."
@@ -219,10 +253,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         *summary_lines(traces, label),
         "",
     ]
-    out.mkdir(parents=True, exist_ok=True)
+    where = Path(args.out)
+    where.mkdir(parents=True, exist_ok=True)
     suffix = f"-{name}" if name else ""
-    (out / f"summary{suffix}.md").write_text("\n".join(lines))
-    plot(traces, out / f"traces{suffix}.png", label)
+    (where / f"summary{suffix}.md").write_text("\n".join(lines))
+    plot(traces, where / f"traces{suffix}.png", label)
     print("\n".join(lines))
     return 0
 

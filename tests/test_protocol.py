@@ -352,6 +352,18 @@ def test_refinement_traces_read_the_second_half_of_a_run(tmp_path: Path) -> None
     assert lines[2].startswith("| bottle_ur10 | RC-NMP+ (default) | -1 ± 0 | 9 ± 0 | 10 ± 0 |")
     assert lines[3].endswith("| 10% |  |")  # CMA-ES: no fidelity column
     assert rt.plot({"bottle_ur10": {"rcnmp": [t], "cmaes": [no_fid]}}, tmp_path / "t.png").is_file()
+    # twice the budget: the same test instances and settings, in their own folder
+    tuned_dir = ROOT / "benchmarks" / "tuned"
+    plain = rt.plan(["open_loop_pusher"], tuned_dir, {}, 2, tmp_path)
+    double = rt.plan(["open_loop_pusher"], tuned_dir, {}, 2, tmp_path, budget_scale=2)
+    assert [j.budget for _, j in plain] == [400] * 4 and [j.budget for _, j in double] == [800] * 4
+    assert [(k, j.seed, j.settings) for k, j in plain] == [
+        (k, j.seed, j.settings) for k, j in double
+    ]
+    assert all(j.out.startswith(str(tmp_path / "budget-x2" / "runs")) for _, j in double)
+    assert not any("budget-x2" in j.out for _, j in plain)
+    with pytest.raises(SystemExit, match="budget-scale"):
+        rt.plan(["open_loop_pusher"], tuned_dir, {}, 2, tmp_path, budget_scale=0)
 
 
 def test_the_ablation_takes_via_rows_from_an_earlier_call_and_names_what_is_missing(
