@@ -689,10 +689,10 @@ class RCNMPOptimizer(BaseOptimizer):
         )
         if improved and reference is not None:
             self.drift_from = reference
-        finite = [e.reward for e in batch if not e.failed and math.isfinite(e.reward)]
-        if not self.best_trace:
-            self.first_mean = float(np.mean(finite)) if finite else -math.inf
-        self.best_trace.append(max([*self.best_trace[-1:], *finite], default=-math.inf))
+        if not self.best_trace:  # a told reward that did not fail is finite (tell checks)
+            kept = [e.reward for e in batch if not e.failed]
+            self.first_mean = float(np.mean(kept)) if kept else -math.inf
+        self.best_trace.append(self._best_reward)
         model = [e.reward for e in batch if _from_model(e)]
         local = [e for e in batch if e.candidate.origin == REFINE_ORIGIN]
         drift = [e.reward for e in batch if e.candidate.origin == DRIFT_ORIGIN]
