@@ -78,6 +78,12 @@ CHANGES: dict[str, tuple[str, ...]] = {
     "1/5th-rule log-step 2 (via points 1)": ("mutation_adaptation_rate",),
     "elite latents shrinking with the step size": ("elite_latent_adaptation",),
     "elite-scaled noise knots (bottle only)": ("mutation_shape",),
+    "local search around the elite's mean (bottle only)": (
+        "refine_fraction",
+        "refine_search",
+        "refine_start",
+        "refine_share",
+    ),
 }
 
 #: options the defaults leave off, measured switched on
@@ -225,9 +231,14 @@ def summarize(
     return table
 
 
-def earlier_via_rows(path: Path, names: list[str], tasks: int) -> list[dict[str, Any]]:
+def earlier_via_rows(
+    path: Path, names: list[str], tasks: int, same_as: dict[str, str] | None = None
+) -> list[dict[str, Any]]:
     """The via-point rows of ``names`` for tasks ``0 .. tasks-1`` from an earlier call's
-    ``runs.csv``, typed as :func:`run_row` makes them; ``SystemExit`` naming what is missing."""
+    ``runs.csv``, typed as :func:`run_row` makes them; ``SystemExit`` naming what is missing.
+    ``same_as`` maps a variant whose via-point config is another's (a change the via-point
+    settings do not use) to that variant, whose rows it takes under its own name."""
+    same_as = same_as or {}
     try:
         with path.open(newline="") as f:
             found = [r for r in csv.DictReader(f) if r["task"] != "bottle"]
@@ -235,7 +246,8 @@ def earlier_via_rows(path: Path, names: list[str], tasks: int) -> list[dict[str,
         raise SystemExit(f"--via-rows {path}: expected an ablation runs.csv ({e})") from e
     rows, missing = [], []
     for name in names:
-        mine = {int(r["seed"]): r for r in found if r["variant"] == name}
+        source = same_as.get(name, name)
+        mine = {int(r["seed"]): r for r in found if r["variant"] == source}
         missing += [f"{name} task {k}" for k in range(tasks) if k not in mine]
         for k in range(tasks):
             if k in mine:
@@ -322,7 +334,11 @@ def main(argv: list[str] | None = None) -> None:
     if unknown:
         raise SystemExit(f"unknown variants {unknown}; known: {list(all_variants)}")
     out = Path(args.out)
-    earlier = earlier_via_rows(Path(args.via_rows), names, args.tasks) if args.via_rows else []
+    via_default = all_variants[DEFAULT][1]
+    same_as = {n: DEFAULT for n in names if n != DEFAULT and all_variants[n][1] == via_default}
+    earlier = (
+        earlier_via_rows(Path(args.via_rows), names, args.tasks, same_as) if args.via_rows else []
+    )
     planned = [
         (name, make_job(name, config, task, seed, out, args.full_budget))
         for name in names

@@ -50,12 +50,19 @@ RANGE = {  # noise in fractions of the action range
 }
 NO_LOCAL = {"refine_fraction": 0.0}  # the defaults before the credited local search (12/2026)
 SIX_KNOTS = {**NO_LOCAL, "initial_knots": 6}  # the defaults before the smoother first population
-FIXED_LOCAL = {"refine_fraction": 0.25, "refine_start": "now", "refine_share": "fixed"}
+FIXED_LOCAL = {  # a fixed share of the best plus noise from the start
+    "refine_fraction": 0.25,
+    "refine_search": "one_fifth",
+    "refine_start": "now",
+    "refine_share": "fixed",
+}
+BEST_LOCAL = {"refine_search": "one_fifth", "refine_start": "success"}  # before the elite's mean
 ISOTROPIC = {**SIX_KNOTS, "mutation_shape": "isotropic"}  # before the elite-scaled knots
 EIGHT_KNOTS = {**ISOTROPIC, "mutation_knots": 8, "mutation_adaptation_rate": 1.0}  # before 5, 2
 SLOW = {**EIGHT_KNOTS, "mutation_adaptation_rate": 0.5, "elite_latent_adaptation": "fixed"}
 VARIANTS: dict[str, dict[str, Any]] = {
     "rcnmp": {},
+    "rcnmp-best-local": BEST_LOCAL,  # the defaults before the elite's weighted mean (12/2026)
     "rcnmp-no-local": NO_LOCAL,  # the defaults before the credited local search (12/2026)
     "rcnmp-six-knots": SIX_KNOTS,  # the defaults before 4 first knots (12/2026)
     "rcnmp-isotropic": ISOTROPIC,  # the defaults before the elite-scaled knots (12/2026)

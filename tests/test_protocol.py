@@ -388,6 +388,14 @@ def test_the_ablation_takes_via_rows_from_an_earlier_call_and_names_what_is_miss
     assert got[1]["error_per_point"] == pytest.approx(0.2 / 3) and got[1]["success"] is None
     with pytest.raises(SystemExit, match=r"lacks 2 via-point runs.*CMA-ES task 3"):
         ab.earlier_via_rows(path, [ab.DEFAULT, "CMA-ES"], 4)
+    # a variant whose via-point config is the default's takes the default's rows, renamed
+    new = "default without a bottle-only change"
+    taken = ab.earlier_via_rows(path, [new], 3, {new: ab.DEFAULT})
+    assert [(r["variant"], r["error_per_point"]) for r in taken] == [
+        (new, r["error_per_point"]) for r in got[:3]
+    ]
+    with pytest.raises(SystemExit, match="lacks 3 via-point runs"):
+        ab.earlier_via_rows(path, [new], 3)
     with pytest.raises(SystemExit, match=r"expected an ablation runs\.csv"):
         ab.earlier_via_rows(tmp_path / "none.csv", [ab.DEFAULT], 1)
     # a call that runs no via point reads them back into the same table, and says so

@@ -239,6 +239,17 @@ def test_later_generations_are_samples_and_crossover_children_all_mutated() -> N
     cands = opt.ask()
     opt.tell(cands, [-float(np.abs(c.trajectory).sum()) for c in cands])
     origins = [c.origin for c in opt.ask()]
+    # A quarter (rounded: 2) is the local search beside the model; of the model's 8, half are
+    # crossover children (an even count).
+    model = ["sample+mutation"] * 4 + ["crossover+mutation"] * 4
+    assert origins == model + ["best+mutation"] * 2
+    alone = RCNMPOptimizer(
+        np.zeros((30, 1)), seed=0, population_size=10, train_steps=5, train_steps_first=5,
+        refine_fraction=0.0, **TINY,
+    )  # fmt: skip
+    cands = alone.ask()
+    alone.tell(cands, [-float(np.abs(c.trajectory).sum()) for c in cands])
+    origins = [c.origin for c in alone.ask()]
     assert origins == ["sample+mutation"] * 6 + ["crossover+mutation"] * 4  # 10 * 0.5 -> 4 even
     ablated = RCNMPOptimizer(
         np.zeros((30, 1)),

@@ -343,8 +343,9 @@ def test_one_fifth_rule_narrows_after_failures_and_widens_after_successes() -> N
 
 def test_refinement_candidates_mutate_the_best_with_their_own_step_size() -> None:
     opt = _told(
-        refine_fraction=0.25, mutation_sigma=0.1, mutation_min=0.001, **HALF_RATE, **FROM_START
-    )
+        refine_fraction=0.25, refine_search="one_fifth", mutation_sigma=0.1, mutation_min=0.001,
+        **HALF_RATE, **FROM_START,
+    )  # fmt: skip
     best = opt.buffer.trajectories[opt.buffer.best_index()].copy()
     cands = opt.ask()
     local = [c for c in cands if c.origin == "best+mutation"]
@@ -364,8 +365,11 @@ def test_refinement_candidates_mutate_the_best_with_their_own_step_size() -> Non
     clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **opt.state_dict()["config"])
     clone.load_state_dict(opt.state_dict())
     assert clone.refinement.step.sigma == opt.refinement.step.sigma
-    # By default none before a rollout reports success, and no refinement without mutation.
-    assert all(c.origin != "best+mutation" for c in _told().ask())
+    # By default a credited quarter from the start (3 of 12), around the elite's weighted mean;
+    # none with refine_fraction=0 or without mutation.
+    default = _told()
+    assert sum(c.origin == "best+mutation" for c in default.ask()) == 3
+    assert type(default.refinement).__name__ == "RecombinationRefinement"
     assert all(c.origin != "best+mutation" for c in _told(refine_fraction=0.0, **FROM_START).ask())
     unmutated = _told(refine_fraction=0.5, mutation=False, **FROM_START)
     assert all(c.origin != "best+mutation" for c in unmutated.ask())
@@ -404,6 +408,37 @@ def test_a_refinement_started_by_success_waits_for_a_rollout_that_reports_one() 
     clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **opt.state_dict()["config"])
     clone.load_state_dict(opt.state_dict())
     assert clone.succeeded
+
+
+def test_recombination_refinement_mutates_the_rank_weighted_mean_of_the_elite() -> None:
+    from rcnmp_opt.rcnmp.strategies import rank_weights
+
+    cfg = dict(refine_fraction=0.5, refine_search="recombine", mutation_sigma=0.1, **FROM_START)
+    opt = _told(generations=2, elite_count=4, **cfg)
+    elite = opt.elite_indices()
+    assert len(elite) == 4
+    w = rank_weights(4)
+    assert w[0] > w[1] > w[2] > w[3] > 0 and w.sum() == pytest.approx(1.0)
+    mean = np.tensordot(w, opt.buffer.trajectories[elite], axes=1)
+    best = opt.buffer.trajectories[elite[0]]
+    assert np.abs(mean - best).max() > 0.01  # the mean is not the best
+    # With the noise switched off the candidates are the mean itself ...
+    opt.refinement.step.sigma = 0.0
+    local = [c.trajectory for c in opt.ask() if c.origin == "best+mutation"]
+    assert len(local) == 6 and all(np.allclose(x, mean, atol=1e-12) for x in local)
+    # ... and with it on, the mean plus draws of about the step size.
+    opt = _told(generations=2, elite_count=4, **cfg)
+    cands = opt.ask()
+    dev = np.stack([c.trajectory for c in cands if c.origin == "best+mutation"]) - mean
+    assert 0.03 < dev.std() < 0.3 and len({round(float(d.sum()), 9) for d in dev}) == 6
+    # Its step size follows its own candidates' successes against the best so far.
+    opt.tell(cands, [1e6 if c.origin == "best+mutation" else -1e6 for c in cands])
+    assert opt.refinement.step.success_rate == 1.0 and opt.step_size.success_rate == 0.0
+    clone = RCNMPOptimizer(np.zeros((T, 1)), seed=5, **opt.state_dict()["config"])
+    clone.load_state_dict(opt.state_dict())
+    assert clone.refinement.step.sigma == opt.refinement.step.sigma
+    with pytest.raises(ValueError, match="refine_search"):
+        RCNMPOptimizer(np.zeros((T, 1)), refine_search="recombined")
 
 
 def test_cma_refinement_searches_offsets_around_the_best_and_restarts_at_the_models() -> None:
@@ -735,7 +770,9 @@ def test_crossover_mutation_scales_only_the_childrens_noise() -> None:
     # identical up to the second ask: the first population has no children
     proposals = {}
     for scale in (0.0, 0.5, 1.0):
-        opt = _told(generations=1, crossover_fraction=0.5, crossover_mutation=scale)
+        opt = _told(
+            generations=1, crossover_fraction=0.5, crossover_mutation=scale, refine_fraction=0.0
+        )  # the model's candidates only
         proposals[scale] = np.stack([c.trajectory for c in opt.ask()])
     n_cross = 6  # half of the 12, an even number
     samples = {k: v[:-n_cross] for k, v in proposals.items()}
@@ -944,7 +981,8 @@ def test_the_path_length_rule_in_the_optimizer_uses_the_knot_draws_of_its_candid
     assert opt.step_size.path is not None and opt.step_size.path.shape == (5,)  # 5 knots, d=1
     cands = opt.ask()
     held = dict(opt._knot_draws)
-    assert sorted(held) == [c.id for c in cands]  # every model candidate's draws kept
+    model = [c.id for c in cands if c.origin != "best+mutation"]  # not the local search's
+    assert sorted(held) == model and len(model) < len(cands)  # every model candidate's draws kept
     assert all(d.shape == (5, 1) for d in held.values())
     from rcnmp_opt.rcnmp.operators import smooth_noise
 

@@ -4,7 +4,8 @@ Run once on the code before a refactor that must not change behaviour (it was ru
 9d0c94b, before the architecture rework); ``tests/test_golden.py`` then asserts that the code
 proposes the same candidates. Run again only when a default changes on purpose (RC-NMP+'s
 population of 20 and early-stopped training, later its 5 noise knots and log-step 2, then its
-elite-scaled noise knots: only the ``rcnmp-default`` case changed each time). Each case: an
+elite-scaled noise knots, then its local search around the elite's weighted mean from the
+start: only the ``rcnmp-default`` case changed each time). Each case: an
 optimizer made with ``from_env`` on a registered task with a fixed seed, three ask/tell
 generations with the task's own rewards.
 Stored per case and generation: the SHA-256 of the candidates' float64 bytes (bit-identity) and

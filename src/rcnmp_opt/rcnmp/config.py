@@ -211,12 +211,12 @@ class PopulationSettings(SettingsGroup):
     crossover_range: tuple[float, float] = (0.05, 0.75)
     """Cut time drawn uniformly in this range of normalized time (paper: [10, 150) of 200)."""
     refine_fraction: float = 0.25
-    """Share of a local search around the best beside the model (cap when credited; 0: none)."""
-    refine_search: Literal["one_fifth", "cma"] = "one_fifth"
-    """The local search: the best plus its own 1/5th-rule noise, or CMA-ES on RBF offsets."""
+    """Share of a local search around the elite beside the model (cap when credited; 0: none)."""
+    refine_search: Literal["one_fifth", "recombine", "cma"] = "recombine"
+    """The local search: the best (or the elite's weighted mean) plus noise, or CMA-ES on RBFs."""
     refine_patience: int | None = None
     """Run the local search only after this many generations without a new best (None: always)."""
-    refine_start: Literal["now", "success"] = "success"
+    refine_start: Literal["now", "success"] = "now"
     """Run the local search from the start, or once a told rollout's info reported success."""
     refine_share: Literal["fixed", "credit"] = "credit"
     """The local search's share: refine_fraction, or moved by how often it makes the best."""
@@ -489,10 +489,11 @@ _GROUPS = {
 
 
 _NO_LOCAL_SEARCH: dict[str, Any] = dict(
-    refine_fraction=0.0, refine_start="now", refine_share="fixed"
+    refine_fraction=0.0, refine_search="one_fifth", refine_start="now", refine_share="fixed"
 )
 """No local search beside the model: RC-NMP+ before it had one (the paper's and the via-point
-settings, judged without one)."""
+settings, judged without one). The inert fields keep the values these presets always had, so
+their configs, and the runs made from them, stay the same when a local-search default moves."""
 
 _PAPER: dict[str, Any] = dict(
     population_size=40,

@@ -10,7 +10,8 @@ changes):
     4. mutate: smoothed Gaussian noise in task space on every candidate;
     5. clip to the action box (done by the base class).
 
-    Beside the model's candidates: a local search around the best (from the first success), and
+    Beside the model's candidates: a local search around the rank-weighted mean of the elite's
+    trajectories (``population.refine_search``; :mod:`rcnmp_opt.rcnmp.refine`), and
     blends of the best with rollouts that reached a sub-goal it misses (tasks that report
     ``info["subgoals"]``; ``population.subgoal_blends``); as an option, mutations of the best in
     one stretch of time (``population.local_mutations``, 0 by default).
@@ -415,7 +416,7 @@ class RCNMPOptimizer(BaseOptimizer):
             shape = self.noise_shape.factor(self)
             trajs = trajs + self.noise(len(trajs), sigma, shape=shape, draws=draws)
             origins = [o + "+mutation" for o in origins]
-        if n_refine:  # local search around the best so far, beside the model
+        if n_refine:  # local search around the elite (or the best), beside the model
             first = self._next_id + len(trajs)  # ask() numbers the proposals in order
             ids = range(first, first + n_refine)
             trajs = np.concatenate([trajs, self.refinement.propose(self, n_refine, ids)])

@@ -6,6 +6,9 @@ the model; ``population.refine_search`` names how (:data:`REFINEMENTS`):
 - :class:`OneFifthRefinement` (``"one_fifth"``): the best plus smoothed noise with its own 1/5th
   success rule, a success being a candidate better than the best so far (a (1+lambda) evolution
   strategy of isotropic steps).
+- :class:`RecombinationRefinement` (``"recombine"``): the rank-weighted mean of the buffer's elite
+  trajectories plus smoothed noise with its own 1/5th rule, after the weighted recombination of
+  CMA-ES: averaging the selected trajectories cancels much of the noise each carries.
 - :class:`CMARefinement` (``"cma"``): the package's CMA-ES (pycma on radial-basis weights,
   :class:`~rcnmp_opt.baselines.cmaes.CMAES`) around the best, in ``units`` per dimension, so its
   covariance learns which directions and which dimensions pay. Whenever the model's candidates
@@ -24,14 +27,21 @@ from typing import TYPE_CHECKING, Any, Protocol, cast
 
 import numpy as np
 
-from rcnmp_opt.rcnmp.strategies import OneFifthRule
+from rcnmp_opt.rcnmp.strategies import OneFifthRule, rank_weights
 
 if TYPE_CHECKING:
     from rcnmp_opt.baselines.cmaes import CMAES
     from rcnmp_opt.core.optimizer import Evaluation
     from rcnmp_opt.rcnmp.optimizer import RCNMPOptimizer
 
-__all__ = ["CMA_BASIS", "REFINEMENTS", "CMARefinement", "OneFifthRefinement", "Refinement"]
+__all__ = [
+    "CMA_BASIS",
+    "REFINEMENTS",
+    "CMARefinement",
+    "OneFifthRefinement",
+    "RecombinationRefinement",
+    "Refinement",
+]
 
 CMA_BASIS = 10
 """Radial basis functions per dimension of :class:`CMARefinement` (as the CMA-ES baseline's)."""
@@ -81,6 +91,20 @@ class OneFifthRefinement:
         self.step.load_state_dict(
             {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
         )
+
+
+class RecombinationRefinement(OneFifthRefinement):
+    """The rank-weighted mean of the elite's trajectories (weights ``log(k + 1/2) - log(rank)``,
+    best first, as CMA-ES weighs its selected points) plus smoothed noise whose step size follows
+    the 1/5th rule, a success being a candidate better than the best so far."""
+
+    def propose(self, opt: RCNMPOptimizer, n: int, ids: Sequence[int]) -> np.ndarray:
+        del ids
+        elite = opt.elite_indices()
+        w = rank_weights(len(elite))
+        mean = np.tensordot(w, opt.buffer.trajectories[elite], axes=1)
+        noise: np.ndarray = opt.noise(n, self.step.scale(opt.generation))
+        return mean + noise
 
 
 class CMARefinement:
@@ -170,5 +194,6 @@ class CMARefinement:
 REFINEMENTS: dict[str, Callable[[RCNMPOptimizer], Refinement]] = {
     "one_fifth": OneFifthRefinement,
     "cma": CMARefinement,
+    "recombine": RecombinationRefinement,
 }
 """``population.refine_search`` -> the refinement's class (built from the optimizer)."""

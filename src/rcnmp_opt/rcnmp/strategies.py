@@ -43,6 +43,7 @@ __all__ = [
     "ScheduledStepSize",
     "StepSize",
     "rank_condition",
+    "rank_weights",
     "value_condition",
 ]
 
@@ -226,7 +227,7 @@ class EliteLatents:
         return mu + opt.elite_scale() * torch.exp(0.5 * logvar) * eps
 
 
-def _rank_weights(k: int) -> np.ndarray:
+def rank_weights(k: int) -> np.ndarray:
     """CMA-ES's recombination weights of ``k`` ranked points, best first, summing to 1."""
     w = math.log(k + 0.5) - np.log(np.arange(1, k + 1))
     return w / w.sum()
@@ -249,7 +250,7 @@ class EliteGaussianLatents:
         eps = opt.standard_normal(n, generator)
         elite = opt.elite_indices()
         mu, logvar = opt.encode_entries(elite, generator)  # (k, L), best first
-        w = torch.as_tensor(_rank_weights(len(elite)), dtype=mu.dtype, device=mu.device)
+        w = torch.as_tensor(rank_weights(len(elite)), dtype=mu.dtype, device=mu.device)
         mean = w @ mu
         dev = mu - mean
         cov = (w[:, None] * dev).T @ dev + torch.diag(w @ logvar.exp())
@@ -381,7 +382,7 @@ class PathLength(_AdaptedStepSize):
         n = draws.shape[1]
         mu = len(draws) // 2
         order = np.argsort(-np.asarray(rewards, np.float64), kind="stable")[:mu]
-        w = _rank_weights(mu)
+        w = rank_weights(mu)
         mu_eff = 1.0 / float(np.sum(w**2))
         c = (mu_eff + 2.0) / (n + mu_eff + 5.0)
         d = 1.0 + 2.0 * max(0.0, math.sqrt((mu_eff - 1.0) / (n + 1.0)) - 1.0) + c
@@ -468,7 +469,7 @@ def elite_knot_covariance(opt: RCNMPOptimizer) -> np.ndarray | None:
     if len(elite) < 2:
         return None
     knots = knot_values(opt, opt.buffer.trajectories[elite])  # best first
-    w = _rank_weights(len(elite))
+    w = rank_weights(len(elite))
     dev = knots - w @ knots
     return _unit_trace((w[:, None] * dev).T @ dev)
 
@@ -538,7 +539,7 @@ class LearnedShape:
         if mu < 2:
             return
         steps = knot_values(opt, trajectories[:mu] - reference)
-        w = _rank_weights(mu)
+        w = rank_weights(mu)
         scatter = _unit_trace((w[:, None] * steps).T @ steps)
         if scatter is None:
             return
