@@ -73,11 +73,15 @@ class OneFifthRefinement:
         self.step = OneFifthRule(opt.config.mutation)
         """The step size (in ``units``)."""
 
+    def center(self, opt: RCNMPOptimizer) -> np.ndarray:
+        """The trajectory (T, d) the noise is added to: the buffer's best."""
+        best: np.ndarray = opt.buffer.trajectories[opt.buffer.best_index()]
+        return best
+
     def propose(self, opt: RCNMPOptimizer, n: int, ids: Sequence[int]) -> np.ndarray:
         del ids
-        best = opt.buffer.trajectories[opt.buffer.best_index()]
         noise: np.ndarray = opt.noise(n, self.step.scale(opt.generation))
-        return best + noise
+        return self.center(opt) + noise
 
     def learn(self, opt: RCNMPOptimizer, evaluations: list[Evaluation], best: float) -> None:
         del opt
@@ -98,13 +102,10 @@ class RecombinationRefinement(OneFifthRefinement):
     best first, as CMA-ES weighs its selected points) plus smoothed noise whose step size follows
     the 1/5th rule, a success being a candidate better than the best so far."""
 
-    def propose(self, opt: RCNMPOptimizer, n: int, ids: Sequence[int]) -> np.ndarray:
-        del ids
+    def center(self, opt: RCNMPOptimizer) -> np.ndarray:
+        """The rank-weighted mean (T, d) of the buffer's elite trajectories."""
         elite = opt.elite_indices()
-        w = rank_weights(len(elite))
-        mean = np.tensordot(w, opt.buffer.trajectories[elite], axes=1)
-        noise: np.ndarray = opt.noise(n, self.step.scale(opt.generation))
-        return mean + noise
+        return np.tensordot(rank_weights(len(elite)), opt.buffer.trajectories[elite], axes=1)
 
 
 class CMARefinement:
