@@ -176,6 +176,30 @@ def test_a_rollout_that_raises_is_told_failed_and_reported(workers: int) -> None
     assert np.isfinite(res.best_reward)
 
 
+class Labelled(Sabotaged):
+    """:class:`Sabotaged` whose every candidate carries its own origin, ``c<id>``."""
+
+    def _propose(self, n: int) -> list[Proposal]:
+        first = self._next_id
+        return [
+            Proposal(p.trajectory, f"c{first + i}", p.params)
+            for i, p in enumerate(super()._propose(n))
+        ]
+
+
+def test_history_names_the_origin_of_each_generations_best_that_did_not_fail() -> None:
+    env = gym.make(ENV)
+    opt = Labelled.from_env(env, seed=0)
+    opt.bad_id = 3
+    events = []
+    res = optimize(env, opt, budget=40, callbacks=[events.append])
+    for row, event in zip(res.history, events, strict=True):
+        rewards = np.where(event.failed, -np.inf, event.rewards)  # a failed one's reward is NaN
+        assert row["best_origin"] == event.candidates[int(np.argmax(rewards))].origin
+    assert events[0].failed[3] and res.history[0]["best_origin"] != "c3"
+    assert len({r["best_origin"] for r in res.history}) == 2  # each generation's own
+
+
 def test_a_worker_that_dies_is_reported_with_its_candidate() -> None:
     env = gym.make(CRASH_ENV)
     opt = Sabotaged.from_env(env, seed=0)

@@ -100,6 +100,8 @@ HISTORY_FIELDS: dict[str, str] = {
     "wall_time": "seconds since the run started (resumed runs continue the count)",
     "optimizer_time": "seconds of it spent in the optimizer's ask and tell (training included)",
     "generation_best": "best reward of this generation (or null)",
+    "best_origin": "origin of the candidate with this generation's best reward (or null): which "
+    "part of the optimizer proposed it (RC-NMP: 'sample', 'crossover', 'best+mutation', ...)",
     "first_success": "rollouts told when the first success was told (null before)",
     "failed": "rollouts of this generation that raised or gave a non-finite reward",
     "failed_ids": "candidate ids of those rollouts",
@@ -885,6 +887,7 @@ class _Run:
             if o.success and self.first_success is None:
                 self.first_success = self.evaluations
         ok = rewards[~failed]
+        origin = candidates[int(np.flatnonzero(~failed)[ok.argmax()])].origin if ok.size else None
         step = self.opt.current_step_size()
         row: dict[str, Any] = {
             "generation": self.generation,
@@ -895,6 +898,7 @@ class _Run:
             "wall_time": round(self._elapsed(), 4),
             "optimizer_time": round(self.optimizer_time, 4),
             "generation_best": float(ok.max()) if ok.size else None,
+            "best_origin": origin,
             "first_success": self.first_success,
             "failed": int(failed.sum()),
             "failed_ids": [f.candidate_id for f in failures],
