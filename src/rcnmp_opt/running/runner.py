@@ -101,7 +101,8 @@ HISTORY_FIELDS: dict[str, str] = {
     "optimizer_time": "seconds of it spent in the optimizer's ask and tell (training included)",
     "generation_best": "best reward of this generation (or null)",
     "best_origin": "origin of the candidate with this generation's best reward (or null): which "
-    "part of the optimizer proposed it (RC-NMP: 'sample', 'crossover', 'best+mutation', ...)",
+    "part of the optimizer proposed it (RC-NMP: 'sample+mutation', 'crossover+mutation', "
+    "'best+mutation' for the local search, ...)",
     "first_success": "rollouts told when the first success was told (null before)",
     "failed": "rollouts of this generation that raised or gave a non-finite reward",
     "failed_ids": "candidate ids of those rollouts",
