@@ -200,6 +200,37 @@ def test_history_names_the_origin_of_each_generations_best_that_did_not_fail() -
     assert len({r["best_origin"] for r in res.history}) == 2  # each generation's own
 
 
+def test_origin_gains_credit_each_raise_of_the_best_to_its_origin_per_half(
+    tmp_path: Path,
+) -> None:
+    from rcnmp_opt.running.results import origin_gains, write_summary_md
+    from rcnmp_opt.running.rundir import RunData
+
+    def run(algo: str, rows: list[tuple[int, float | None, str | None]]) -> RunData:
+        history = [{"evaluations": e, "best_reward": b, "best_origin": o} for e, b, o in rows]
+        return RunData(tmp_path, {"algorithm": algo, "env": {"id": ENV}}, history, None, None)
+
+    a = run("rcnmp", [(10, -5.0, "s"), (20, -4.0, "x"), (30, -4.0, "s"), (40, -1.0, "b")])
+    b = run("rcnmp", [(10, None, None), (20, -3.0, "s"), (30, -2.0, "s"), (40, -2.0, "x")])
+    one = run("cmaes", [(10, -5.0, "cma"), (20, -1.0, "cma")])
+    old = [{"evaluations": 10, "best_reward": -9.0}, {"evaluations": 20, "best_reward": -1.0}]
+    before = RunData(tmp_path, a.config, old, None, None)  # logged before the column
+    got = {(g.algorithm, g.origin): g for g in origin_gains([a, b, one, before])}
+    assert set(got) == {("rcnmp", "b"), ("rcnmp", "s"), ("rcnmp", "x")}  # one origin: nothing
+    # first halves: x raised a by 1; b's first best (-3) had none before it, so no raise
+    assert got["rcnmp", "x"].new_bests == (1, 0) and got["rcnmp", "x"].gain_share[0] == 1.0
+    # second halves: b by 3 in a, s by 1 in b
+    assert got["rcnmp", "b"].gain_share == (0.0, 0.75) and got["rcnmp", "s"].new_bests == (0, 1)
+    assert got["rcnmp", "s"].gain_share == (0.0, 0.25)
+    assert [g.origin for g in origin_gains([a, b])] == ["x", "b", "s"]  # by summed share
+
+    write_summary_md([], tmp_path / "summary.md", origin_gains([a, b]))
+    assert (
+        "| rcnmp/BottlePassing2D-v0 | rcnmp | b | 0 / 1 | 0.00 / 0.75 |"
+        in (tmp_path / "summary.md").read_text()
+    )
+
+
 def test_a_worker_that_dies_is_reported_with_its_candidate() -> None:
     env = gym.make(CRASH_ENV)
     opt = Sabotaged.from_env(env, seed=0)

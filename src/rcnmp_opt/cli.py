@@ -416,7 +416,12 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     from rcnmp_opt.algorithms import ALGORITHMS, as_setting_value, check_settings
     from rcnmp_opt.running import rundir
     from rcnmp_opt.running.plotting import plot_dir
-    from rcnmp_opt.running.results import summarize, write_summary_csv, write_summary_md
+    from rcnmp_opt.running.results import (
+        origin_gains,
+        summarize,
+        write_summary_csv,
+        write_summary_md,
+    )
     from rcnmp_opt.running.sweep import Job, run_sweep
 
     cfg = load_compare_config(args.config) if args.config else {}
@@ -491,9 +496,10 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         outer.close()
         _shutdown_ray(started)
     finished = [r for r in results if r.ok]
-    rows = summarize([rundir.load_run(r.job.out) for r in finished])
+    loaded = [rundir.load_run(r.job.out) for r in finished]
+    rows = summarize(loaded)
     write_summary_csv(rows, out / "summary.csv")
-    write_summary_md(rows, out / "summary.md")
+    write_summary_md(rows, out / "summary.md", origin_gains(loaded))
     failed_runs = [r for r in results if not r.ok]
     if failed_runs:
         with open(out / "summary.md", "a") as f:

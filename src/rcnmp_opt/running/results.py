@@ -22,11 +22,13 @@ from rcnmp_opt.running.rundir import RunData
 
 __all__ = [
     "SUMMARY_FIELDS",
+    "OriginGain",
     "SummaryRow",
     "best_curve",
     "fidelity_curve",
     "fidelity_entry",
     "mean_curve",
+    "origin_gains",
     "standard_error",
     "step_size_curve",
     "summarize",
@@ -170,6 +172,66 @@ def summarize(runs: Iterable[RunData]) -> list[SummaryRow]:
     return out
 
 
+@dataclass(frozen=True)
+class OriginGain:
+    """What one origin of candidates (an optimizer's part) gave one environment x algorithm.
+
+    ``new_bests`` counts the generations whose best candidate came from ``origin`` and raised
+    the run's best, in the first and the second half of each run's rollouts; ``gain_share`` is
+    that origin's share of the summed raises in each half, over the runs (NaN in a half
+    without any raise). The first generation has no best before it, so it counts in neither.
+    """
+
+    env: str
+    algorithm: str
+    origin: str
+    new_bests: tuple[int, int]
+    gain_share: tuple[float, float]
+
+
+def origin_gains(runs: Iterable[RunData]) -> list[OriginGain]:
+    """Which origin made each raise of the run's best (history column ``best_origin``), per
+    (env, algorithm), in first-seen order, origins by their summed share; runs logged before
+    the column, or whose optimizer labels every candidate alike, give nothing to compare."""
+    groups: dict[tuple[str, str], dict[str, np.ndarray]] = {}
+    for run in runs:
+        if not run.history or "best_origin" not in run.history[-1]:
+            continue
+        per_origin = groups.setdefault((run.env_id, run.algorithm), {})
+        half = run.evaluations / 2
+        before = None
+        for row in run.history:
+            best = row["best_reward"]
+            if best is not None and before is not None and best > before:
+                origin = row.get("best_origin") or "unknown"
+                tally = per_origin.setdefault(origin, np.zeros((2, 2)))  # [count, gain] x half
+                h = int(row["evaluations"] > half)
+                tally[h] += (1.0, best - before)
+            if best is not None:
+                before = best
+    out = []
+    for (env, algo), per_origin in groups.items():
+        if len(per_origin) < 2:
+            continue
+        total = np.sum(list(per_origin.values()), axis=0)[:, 1]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            shares = {
+                o: np.where(total > 0, t[:, 1] / total, np.nan) for o, t in per_origin.items()
+            }
+        for origin in sorted(per_origin, key=lambda o: -np.nansum(shares[o])):
+            count = per_origin[origin][:, 0]
+            out.append(
+                OriginGain(
+                    env=env,
+                    algorithm=algo,
+                    origin=origin,
+                    new_bests=(int(count[0]), int(count[1])),
+                    gain_share=(float(shares[origin][0]), float(shares[origin][1])),
+                )
+            )
+    return out
+
+
 def _csv_value(v: Any) -> Any:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return ""
@@ -185,8 +247,13 @@ def write_summary_csv(rows: Sequence[SummaryRow], path: str | os.PathLike[str]) 
             writer.writerow([_csv_value(getattr(r, k)) for k in SUMMARY_FIELDS])
 
 
-def write_summary_md(rows: Sequence[SummaryRow], path: str | os.PathLike[str]) -> None:
-    """``summary.md``: a Markdown table, one row per environment x algorithm."""
+def write_summary_md(
+    rows: Sequence[SummaryRow],
+    path: str | os.PathLike[str],
+    origins: Sequence[OriginGain] = (),
+) -> None:
+    """``summary.md``: a Markdown table, one row per environment x algorithm, and a second one,
+    one row per origin, of :func:`origin_gains` where ``origins`` holds any."""
     lines = [
         "| env | algorithm | runs | successes | median rollouts to first success "
         "| final best reward (mean ± s.e.) | rollouts used (mean) |",
@@ -201,4 +268,22 @@ def write_summary_md(rows: Sequence[SummaryRow], path: str | os.PathLike[str]) -
             f"| {r.env} | {r.algorithm} | {r.runs} | {r.successes} | {median} "
             f"| {r.best_reward_mean:.3f}{se} | {r.rollouts_mean:g} |"
         )
+    if origins:
+        lines += [
+            "",
+            "Which part of the optimizer made each new best (history column `best_origin`), in "
+            "the first / second half of the rollouts:",
+            "",
+            "| env | algorithm | origin | new bests | share of the gain |",
+            "|---|---|---|---:|---:|",
+        ]
+
+        def share(x: float) -> str:
+            return "—" if math.isnan(x) else f"{x:.2f}"
+
+        lines += [
+            f"| {o.env} | {o.algorithm} | {o.origin} | {o.new_bests[0]} / {o.new_bests[1]} "
+            f"| {share(o.gain_share[0])} / {share(o.gain_share[1])} |"
+            for o in origins
+        ]
     Path(path).write_text("\n".join(lines) + "\n")
