@@ -571,12 +571,15 @@ def test_absolute_noise_in_a_box_of_another_scale_warns() -> None:
             RCNMPOptimizer(np.zeros((50, 2)), seed=0, **settings)
         return [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
 
-    (millimetres,) = warned(bounds=(-500.0, 500.0))
+    absolute = {"mutation_box_min": None}
+    (millimetres,) = warned(bounds=(-500.0, 500.0), **absolute)
     assert "0.0001 of the action box's extent" in millimetres
     assert "units='action_range'" in millimetres
-    (one_wide_dim,) = warned(bounds=([-500.0, -0.5], [500.0, 0.5]))  # one dimension off is enough
+    (one_wide_dim,) = warned(bounds=([-500.0, -0.5], [500.0, 0.5]), **absolute)  # one is enough
     assert "0.0001 to 0.1" in one_wide_dim
-    assert warned(bounds=([-0.02, -1.0], [0.02, 1.0]))  # noise larger than half the box
+    assert warned(bounds=(-500.0, 500.0)) == []  # the default floor: 2 % of the box
+    (narrow,) = warned(bounds=([-0.02, -1.0], [0.02, 1.0]))  # noise larger than half the box
+    assert "0.05 to 2.5" in narrow and "nothing lowers them" in narrow
     assert warned() == []  # unbounded: nothing to compare with
     assert warned(bounds=(-np.pi, np.pi)) == []  # radians in a full turn
     assert warned(bounds=(-500.0, 500.0), units="action_range") == []  # fractions of the box
@@ -927,6 +930,42 @@ def test_action_range_units_optimize_the_same_in_any_unit_system() -> None:
     np.testing.assert_allclose(milli[0], base[0], rtol=0, atol=1e-12)
     absolute, _ = _scaled_run(8.0, 1, units="trajectory")
     assert not np.allclose(absolute[0], _scaled_run(1.0, 1, units="trajectory")[0][0])
+
+
+def test_box_floors_raise_the_noise_of_a_wide_dimension_and_only_there() -> None:
+    """mutation_box_min and initial_noise_box_min raise a bounded dimension's scales until the
+    noise is that share of its box; a narrow or unbounded dimension keeps the given noise."""
+    low, high = np.array([-np.pi, -np.inf]), np.array([np.pi, np.inf])
+    opt = RCNMPOptimizer(
+        np.zeros((50, 2)),
+        seed=0,
+        bounds=(low, high),
+        population_size=200,
+        mutation_box_min=0.02,
+        initial_noise_box_min=0.05,
+    )
+    np.testing.assert_allclose(opt.unit * 0.1, [0.02 * 2 * np.pi, 0.1])  # mutation_sigma 0.1
+    np.testing.assert_allclose(opt.initial_unit * 0.15, [0.05 * 2 * np.pi, 0.15])  # initial 0.15
+    moves = np.stack([c.trajectory for c in opt.ask()[1:]])  # the first population's variants
+    ratio = moves[..., 0].std() / moves[..., 1].std()
+    assert ratio == pytest.approx(0.05 * 2 * np.pi / 0.15, rel=0.1)
+    narrow = RCNMPOptimizer(np.zeros((50, 2)), seed=0, bounds=(-1.0, 1.0), mutation_box_min=0.02)
+    np.testing.assert_array_equal(narrow.unit, [1.0, 1.0])  # 0.1 is more than 2 % of 2 already
+    for bad in ("x", -0.1):
+        with pytest.raises(ValueError, match="mutation_box_min"):
+            RCNMPConfig(mutation_box_min=bad)
+
+
+def test_box_floors_that_act_optimize_the_same_in_any_unit_system() -> None:
+    """Where the floors set the noise (here in both unit systems), the task in units 8 times
+    larger gives the same optimization in normalized terms, as the range units do."""
+    floors = {"mutation_box_min": 0.2, "initial_noise_box_min": 0.3}
+    base, base_rewards = _scaled_run(1.0, 3, **floors)
+    eight, eight_rewards = _scaled_run(8.0, 3, **floors)
+    for a, b in zip(base, eight, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert base_rewards == eight_rewards
+    assert not np.allclose(base[0], _scaled_run(1.0, 1)[0][0])  # the floors acted
 
 
 def test_a_mutation_degree_the_first_knots_cannot_carry_names_the_fix() -> None:

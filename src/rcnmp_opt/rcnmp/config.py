@@ -293,6 +293,8 @@ class MutationSettings(SettingsGroup):
         "crossover_scale": "crossover_mutation",
         "initial_sigma": "initial_noise",
         "initial_spread": "initial_noise_spread",
+        "box_min": "mutation_box_min",
+        "initial_box_min": "initial_noise_box_min",
     }
 
     enabled: bool = True
@@ -327,6 +329,10 @@ class MutationSettings(SettingsGroup):
     """Noise knots of the first population (None: knots)."""
     initial_spread: float = 1.0
     """First population's noise from initial_sigma / this to initial_sigma * this (1: one scale)."""
+    box_min: float | None = 0.02
+    """Scales of a bounded dimension grow until sigma is this share of its box (None: as given)."""
+    initial_box_min: float | None = 0.05
+    """The first population's noise, at least this share of each bounded box extent (None: none)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
@@ -335,6 +341,8 @@ class MutationSettings(SettingsGroup):
             check_number(self, name)
         check_number(self, "initial_sigma", optional=True)
         check_number(self, "initial_spread")
+        check_number(self, "box_min", optional=True)
+        check_number(self, "initial_box_min", optional=True)
         if self.initial_spread < 1:
             spread = self.initial_spread
             raise ValueError(f"initial_noise_spread must be at least 1, got {spread!r}")
@@ -520,6 +528,8 @@ _PAPER: dict[str, Any] = dict(
     mutation_shape="isotropic",
     initial_noise=None,
     initial_knots=None,
+    mutation_box_min=None,  # absolute scales, as published
+    initial_noise_box_min=None,
     replay_keep_last=10,
     replay_keep_best=1,
     replay_keep_random=2,
@@ -568,6 +578,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "mutation_adaptation_rate": 1.0,  # the log-step these settings were judged with
         "mutation_shape": "isotropic",  # the noise these settings were judged with
         "subgoal_blends": 0,  # judged without (ViaPoints reports no sub-goals either)
+        "mutation_box_min": None,  # judged without the box floors (they do not act on it)
+        "initial_noise_box_min": None,
         **_NO_LOCAL_SEARCH,
     },
     "via_points_paper": {**_PAPER, **_VIA_POINTS},

@@ -59,6 +59,7 @@ from rcnmp_opt.rcnmp.strategies import (
     STEP_SIZES,
     Normalizer,
     box_extent,
+    floored_unit,
     unit_scale,
 )
 
@@ -301,9 +302,16 @@ class RCNMPOptimizer(BaseOptimizer):
             keep_top=r.keep_elite,
         )
         self.times = torch.linspace(0.0, 1.0, self.horizon, dtype=torch.float32)
-        self.unit = unit_scale(c.units, self.low, self.high)
-        """array (d,): one unit of the scales (``units``) in trajectory units, per dimension."""
-        _warn_if_noise_misfits_box(c, self.low, self.high)
+        mut = c.mutation
+        self.unit = floored_unit(
+            unit_scale(c.units, self.low, self.high), mut.box_min, mut.sigma, self.low, self.high
+        )
+        """array (d,): one unit of the scales (``units``) in trajectory units, per dimension
+        (larger where ``mutation_box_min`` raises the noise of a small one)."""
+        first = mut.sigma if mut.initial_sigma is None else mut.initial_sigma
+        self.initial_unit = floored_unit(self.unit, mut.initial_box_min, first, self.low, self.high)
+        """array (d,): :attr:`unit` for the first population's noise (``initial_noise_box_min``)."""
+        _warn_if_noise_misfits_box(c, self.low, self.high, self.unit)
         self.normalizer = Normalizer(
             c.training.normalization, c.training.normalization_floor * self.unit
         )
@@ -545,7 +553,7 @@ class RCNMPOptimizer(BaseOptimizer):
         if m.initial_spread > 1:  # scales log-evenly over the spread, in random order
             ladder = m.initial_spread ** np.linspace(-1.0, 1.0, n)
             sigma = sigma * self.rng.permutation(ladder)
-        return base + self.noise(n, sigma, m.initial_knots)
+        return base + self.noise(n, sigma, m.initial_knots) * (self.initial_unit / self.unit)
 
     def _crossover(self, z: torch.Tensor) -> np.ndarray:
         """Children (2m, T, d) of the latent pairs ``z[:m]``, ``z[m:]``: each decoded with the
@@ -956,11 +964,13 @@ NOISE_TO_BOX = (0.005, 0.5)
 :func:`_warn_if_noise_misfits_box` warns (the protocol's tasks lie between 0.016 and 0.14)."""
 
 
-def _warn_if_noise_misfits_box(config: RCNMPConfig, low: np.ndarray, high: np.ndarray) -> None:
+def _warn_if_noise_misfits_box(
+    config: RCNMPConfig, low: np.ndarray, high: np.ndarray, unit: np.ndarray
+) -> None:
     """Warn when the absolute noise (``units="trajectory"``) is tiny or huge next to a bounded
     dimension of the action box: the defaults were chosen for trajectories about a unit wide,
-    so a task in millimetres would be searched at a thousandth of that scale, one in degrees at
-    a fiftieth."""
+    so without ``mutation_box_min`` a task in millimetres would be searched at a thousandth of
+    that scale, and one in kilometres is searched at a thousand times it."""
     if config.units != "trajectory" or not config.mutation.enabled:
         return
     extent = box_extent(low, high)
@@ -968,7 +978,7 @@ def _warn_if_noise_misfits_box(config: RCNMPConfig, low: np.ndarray, high: np.nd
     if not bounded.any():
         return
     sigma = config.mutation.sigma
-    ratio = sigma / extent[bounded]
+    ratio = sigma * unit[bounded] / extent[bounded]  # unit: 1 but where mutation_box_min acts
     lo, hi = NOISE_TO_BOX
     if lo <= ratio.min() and ratio.max() <= hi:
         return
@@ -977,7 +987,8 @@ def _warn_if_noise_misfits_box(config: RCNMPConfig, low: np.ndarray, high: np.nd
         f"the mutation noise ({sigma:g}, in the trajectory's units) is {share} of the action "
         f"box's extent per dimension ({np.round(extent, 4).tolist()}), "
         f"outside [{lo:g}, {hi:g}]: the defaults are absolute, chosen for trajectories about a "
-        "unit wide. Set units='action_range' (the scales become fractions of the box) or "
+        "unit wide (mutation_box_min raises them in a wide box, nothing lowers them in a narrow "
+        "one). Set units='action_range' (the scales become fractions of the box) or "
         "mutation_sigma, initial_noise, mutation_min and normalize_floor in your task's units",
         UserWarning,
         stacklevel=3,

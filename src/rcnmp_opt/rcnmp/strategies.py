@@ -104,6 +104,20 @@ def unit_scale(units: str, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(per_dim) & (per_dim > 0), per_dim, 1.0)
 
 
+def floored_unit(
+    unit: np.ndarray, share: float | None, sigma: float, low: np.ndarray, high: np.ndarray
+) -> np.ndarray:
+    """``unit`` (d,) raised per bounded dimension until ``sigma`` units are ``share`` of the
+    action box's extent there (``mutation_box_min``, ``initial_noise_box_min``); unchanged
+    where ``share`` is None or 0, ``sigma`` is 0, or the box is unbounded or empty."""
+    if not share or sigma <= 0:
+        return unit
+    extent = box_extent(low, high)
+    bounded = np.isfinite(extent) & (extent > 0)
+    need = np.where(bounded, share * np.where(bounded, extent, 0.0) / (sigma * unit), 1.0)
+    return unit * np.maximum(need, 1.0)
+
+
 def box_extent(low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """The action box's extent ``high - low`` per dimension, its smallest over time, shape (d,)
     (inf where unbounded, 0 where empty)."""
