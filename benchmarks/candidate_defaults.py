@@ -26,8 +26,10 @@ tuning split has without touching the test split. Writes ``<results>/<name>-scre
 ``--user-tasks N`` adds the two tasks in a user's units of ``benchmarks/user_tasks.py`` (the
 3-link arm in radians, Reacher's open-loop torques), N runs each from seed 200 on, where the
 package's families may not say what a user's task does. Each user run's result is kept in
-``<out>/runs/user_tasks/`` (a JSON file a run, by task, seed and settings) and reused by a later
-call of the same package code (with ``--keep``, of any), so the defaults' user runs are made once.
+``<out>/runs/user_tasks/`` (a JSON file a run, by task, seed and settings, with the whole config
+they resolve to) and reused by a later call of the same package code (with ``--keep``, of any,
+but never where the config resolves otherwise now: after a change of a default the defaults' kept
+runs are made again), so the defaults' user runs are made once.
 
     .venv/bin/python benchmarks/candidate_defaults.py --jobs 2 --split screen --instances 6 \
         --set train_stop_tolerance=0.1
@@ -65,7 +67,8 @@ from _common import (
 )
 from protocol import FAMILIES, _describe, _job, _tag, _verdict, action_range, resolve
 
-from rcnmp_opt.running.rundir import load_run
+from rcnmp_opt import RCNMPOptimizer
+from rcnmp_opt.running.rundir import jsonable, load_run
 from rcnmp_opt.running.sweep import code_version, machine_id
 
 
@@ -198,6 +201,25 @@ def _user_run(item: tuple[str, str, int, dict[str, Any]]) -> dict[str, Any]:
     return {"key": f"user:{task}|{kind}", "seed": seed, "best_reward": best, "seconds": seconds}
 
 
+_RESOLVED: dict[tuple[str, str], dict[str, Any]] = {}
+
+
+def _resolved_config(task: str, settings: dict[str, Any]) -> dict[str, Any]:
+    """Every setting RC-NMP+ gets on a user task with ``settings`` (the defaults resolved), as a
+    run's kept result records them: a kept run whose config differs ran other defaults."""
+    key = (task, json.dumps(settings, sort_keys=True))
+    if key not in _RESOLVED:
+        user_tasks.register_my_tasks()
+        env = user_tasks.TASKS[task]()
+        try:
+            budget = user_tasks.BUDGET
+            opt = RCNMPOptimizer.from_env(env, seed=0, max_evaluations=budget, **settings)
+            _RESOLVED[key] = json.loads(json.dumps(jsonable(opt.config.to_dict())))
+        finally:
+            env.close()
+    return _RESOLVED[key]
+
+
 def _user_cache_file(cache: Path, item: tuple[str, str, int, dict[str, Any]]) -> Path:
     """Where a user-task run's result is kept: by task, seed and settings (not by kind, so the
     defaults' runs are shared by every candidate)."""
@@ -210,7 +232,8 @@ def _cached_user_run(
     cache: Path | None, item: tuple[str, str, int, dict[str, Any]], keep: bool
 ) -> dict[str, Any] | None:
     """The kept result of a user-task run, or None: none kept, another run's settings (a hash
-    clash), or a run of other package code unless ``keep``."""
+    clash), a config that resolves otherwise now (a default changed since the run, which
+    ``keep`` does not excuse), or a run of other package code unless ``keep``."""
     if cache is None:
         return None
     path = _user_cache_file(cache, item)
@@ -220,9 +243,13 @@ def _cached_user_run(
         return None
     if kept.get("settings") != json.loads(json.dumps(item[3])):
         return None
+    task, kind, seed, settings = item
+    if kept.get("config") != _resolved_config(task, settings):
+        print(f"user:{task}|{kind} seed {seed}: kept run ran other settings (a default changed "
+              "since?); made again")  # fmt: skip
+        return None
     if not keep and kept.get("code_version") != code_version():
         return None
-    task, kind, seed, _ = item
     return {"key": f"user:{task}|{kind}", "seed": seed, "best_reward": kept["best_reward"],
             "seconds": kept["seconds"], "machine": kept.get("machine")}  # fmt: skip
 
@@ -260,7 +287,9 @@ def user_runs(
             if cache is not None:  # written as each finishes: a killed call loses only the rest
                 path = _user_cache_file(cache, items[k])
                 path.parent.mkdir(parents=True, exist_ok=True)
-                kept = {"settings": items[k][3], "best_reward": row["best_reward"],
+                kept = {"settings": items[k][3],
+                        "config": _resolved_config(items[k][0], items[k][3]),
+                        "best_reward": row["best_reward"],
                         "seconds": row["seconds"], "code_version": code_version(),
                         "machine": machine_id()}  # fmt: skip
                 path.write_text(json.dumps(kept, indent=1))

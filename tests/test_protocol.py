@@ -208,6 +208,11 @@ def test_a_candidate_default_is_judged_on_the_tuning_split_only(tmp_path: Path) 
     assert cand.user_tasks.action_range("arm") == pytest.approx(2 * math.pi)  # radians
     assert cand.user_tasks.action_range("reacher") == pytest.approx(2.0)  # N m
     assert cand.user_runs(relative, 0, 1) == []
+    # A kept user run is matched by the whole config its settings resolve to, defaults included.
+    resolved = cand._resolved_config("arm", {"mutation_sigma": 0.3})
+    assert resolved["mutation"]["sigma"] == 0.3
+    defaults = cand._resolved_config("arm", {})
+    assert resolved["mutation"]["box_min"] == defaults["mutation"]["box_min"] is not None
     # A table's file carries the split once, whether or not the name already ends in it.
     assert cand.table_name("steps-150", "both") == "steps-150-both.md"
     assert cand.table_name("steps-150-both", "both") == "steps-150-both.md"
@@ -230,6 +235,8 @@ def test_user_task_runs_are_kept_and_reused_only_for_the_same_settings_and_code(
         return {"key": f"user:{task}|{kind}", "seed": seed, "best_reward": best, "seconds": 1.0}
 
     monkeypatch.setattr(cand, "_user_run", fake_run)
+    defaults_now = {"mutation_sigma": 0.1}
+    monkeypatch.setattr(cand, "_resolved_config", lambda task, s: {**defaults_now, **s})
     cache = tmp_path / "user_tasks"
     first = cand.user_runs({"refine_fraction": 0.25}, 2, 1, cache)
     assert len(made) == 8 and not any(r["reused"] for r in first)  # 2 tasks x 2 kinds x 2 seeds
@@ -251,6 +258,14 @@ def test_user_task_runs_are_kept_and_reused_only_for_the_same_settings_and_code(
     assert made == []
     cand.user_runs({"refine_fraction": 0.5}, 2, 1, cache)
     assert len(made) == 8
+    # A default changed since: the kept runs of both kinds ran other settings, made even with keep.
+    made.clear()
+    defaults_now["mutation_sigma"] = 0.2
+    again = cand.user_runs({"refine_fraction": 0.5}, 2, 1, cache, True)
+    assert len(made) == 8 and not any(r["reused"] for r in again)
+    made.clear()
+    assert all(r["reused"] for r in cand.user_runs({"refine_fraction": 0.5}, 2, 1, cache, True))
+    assert made == []
     # A cache file of other settings under the same name (a clash) is not taken for this run.
     item = ("arm", "default", 200, {})
     path = cand._user_cache_file(cache, item)
