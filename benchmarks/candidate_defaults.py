@@ -67,9 +67,9 @@ from _common import (
 )
 from protocol import FAMILIES, _describe, _job, _tag, _verdict, action_range, resolve
 
-from rcnmp_opt import RCNMPOptimizer
+from rcnmp_opt import RCNMPConfig, RCNMPOptimizer
 from rcnmp_opt.running.rundir import jsonable, load_run
-from rcnmp_opt.running.sweep import code_version, machine_id
+from rcnmp_opt.running.sweep import code_version, machine_id, same_config
 
 
 def parse_settings(items: Sequence[str]) -> dict[str, Any]:
@@ -233,7 +233,8 @@ def _cached_user_run(
 ) -> dict[str, Any] | None:
     """The kept result of a user-task run, or None: none kept, another run's settings (a hash
     clash), a config that resolves otherwise now (a default changed since the run, which
-    ``keep`` does not excuse), or a run of other package code unless ``keep``."""
+    ``keep`` does not excuse; a setting added since at its old behaviour matches, as for the
+    families' runs), or a run of other package code unless ``keep``."""
     if cache is None:
         return None
     path = _user_cache_file(cache, item)
@@ -244,7 +245,7 @@ def _cached_user_run(
     if kept.get("settings") != json.loads(json.dumps(item[3])):
         return None
     task, kind, seed, settings = item
-    if kept.get("config") != _resolved_config(task, settings):
+    if not same_config(kept.get("config"), _resolved_config(task, settings), RCNMPConfig):
         print(f"user:{task}|{kind} seed {seed}: kept run ran other settings (a default changed "
               "since?); made again")  # fmt: skip
         return None

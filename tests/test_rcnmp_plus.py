@@ -1255,6 +1255,14 @@ def test_restart_draws_come_before_the_first_success_from_their_generation_on() 
     ratio = float(np.std(fresh) / np.std(first))
     assert 0.7 < ratio < 1.4, ratio
     assert abs(float(fresh.mean())) < 0.5 * float(np.std(fresh))  # centred on zeros, not the best
+    # restart_width widens the fresh draws only: the first population keeps its spread
+    _, wide = _restart_run(None, restart_draws=6, restart_after=1, restart_gain=None,
+                           restart_width=3.0)  # fmt: skip
+    first_wide = np.stack([c.trajectory for c in wide[0] if c.origin == "init+mutation"])
+    np.testing.assert_array_equal(first_wide, first)
+    fresh_wide = np.stack([c.trajectory for g in wide[1:] for c in g if c.origin == RESTART_ORIGIN])
+    ratio = float(np.std(fresh_wide) / np.std(fresh))
+    assert 2.4 < ratio < 3.6, ratio
 
 
 def test_restart_draws_are_not_judged_by_the_step_size_and_are_off_by_default() -> None:
@@ -1268,7 +1276,7 @@ def test_restart_draws_are_not_judged_by_the_step_size_and_are_off_by_default() 
     assert all(c.origin != RESTART_ORIGIN for cands in generations for c in cands)
     bad_values = (
         {"restart_draws": -1}, {"restart_after": 0}, {"restart_draws": 1.5},
-        {"restart_gain": -0.1}, {"restart_gain": "small"},
+        {"restart_gain": -0.1}, {"restart_gain": "small"}, {"restart_width": 0.0},
     )  # fmt: skip
     for bad in bad_values:
         with pytest.raises(ValueError, match=next(iter(bad))):

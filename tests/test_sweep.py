@@ -215,6 +215,20 @@ def test_a_setting_whose_default_changed_after_it_was_added_matches_its_old_beha
     del old["population"]["elite_adaptation"]
     assert same_settings(old, fixed)
     assert not same_settings(old, Job(ENV, "rcnmp", 0, 40, "unused"))
+    # And the noise floors in a wide box (added None, then 0.02 and 0.05): a config recorded
+    # without them ran without floors. A setting added at its old behaviour (restart_width=1.0)
+    # still matches today's config.
+    from rcnmp_opt.running.sweep import same_config
+
+    today = json.loads(json.dumps(rundir.jsonable(RCNMPConfig().to_dict())))
+    assert same_config(today, today, RCNMPConfig)
+    for group, key, matches in (("mutation", "box_min", False),
+                                ("mutation", "initial_box_min", False),
+                                ("population", "restart_width", True)):  # fmt: skip
+        recorded = json.loads(json.dumps(today))
+        del recorded[group][key]
+        assert same_config(recorded, today, RCNMPConfig) is matches, key
+    assert not same_config(None, today, RCNMPConfig)
 
 
 def test_an_unfinished_run_lacking_a_setting_is_run_again_not_resumed(tmp_path: Path) -> None:

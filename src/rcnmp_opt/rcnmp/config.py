@@ -238,6 +238,8 @@ class PopulationSettings(SettingsGroup):
     """The first generation (0-based) with restart_draws; also the span restart_gain looks over."""
     restart_gain: float | None = 0.01
     """Draw only while the best gained at most this share of its lead over generation 0's mean."""
+    restart_width: float = 1.0
+    """The restart draws' noise, a multiple of the first population's (1: its own spread)."""
 
     def __post_init__(self) -> None:
         check_choice(self, "latents", LATENT_SAMPLERS)
@@ -249,6 +251,7 @@ class PopulationSettings(SettingsGroup):
         check_int(self, "restart_draws", 0)
         check_int(self, "restart_after", 1)
         check_number(self, "restart_gain", optional=True)
+        check_number(self, "restart_width", positive=True)
         check_fraction(self, "momentum")
         check_number(self, "elite_scale")
         check_choice(self, "elite_adaptation", ("fixed", "step_size"))
@@ -622,6 +625,8 @@ RCNMPConfig.before_added = {  # settings added off, then made the default
     "train_stop_tolerance": None,
     "elite_latent_adaptation": "fixed",
     "mutation_shape": "isotropic",
+    "mutation_box_min": None,
+    "initial_noise_box_min": None,
     **_NO_LOCAL_SEARCH,
 }
 RCNMPConfig.family_presets = {"via_points": "via_points"}

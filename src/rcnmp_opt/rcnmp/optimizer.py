@@ -441,7 +441,7 @@ class RCNMPOptimizer(BaseOptimizer):
             trajs = np.concatenate([trajs, self._local_mutations(n_local)])
             origins += [LOCAL_ORIGIN] * n_local
         if n_restart:  # off a plateau before the first success: the first population's spread
-            trajs = np.concatenate([trajs, self._first_variants(n_restart)])
+            trajs = np.concatenate([trajs, self._first_variants(n_restart, p.restart_width)])
             origins += [RESTART_ORIGIN] * n_restart
         return [Proposal(t, o) for t, o in zip(trajs, origins, strict=True)]
 
@@ -543,12 +543,14 @@ class RCNMPOptimizer(BaseOptimizer):
             props += [Proposal(t, "init+mutation") for t in self._first_variants(n - k)]
         return props
 
-    def _first_variants(self, n: int) -> np.ndarray:
+    def _first_variants(self, n: int, width: float = 1.0) -> np.ndarray:
         """``n`` noisy variants (n, T, d) of the initial trajectories, in turn, as the first
-        population draws them (``initial_noise``, ``initial_knots``, ``initial_noise_spread``)."""
+        population draws them (``initial_noise``, ``initial_knots``, ``initial_noise_spread``),
+        their noise ``width`` times as wide (the restart draws' ``restart_width``)."""
         init = self.initial_trajectories
         m = self.config.mutation
         sigma: float | np.ndarray = m.scheduled(0) if m.initial_sigma is None else m.initial_sigma
+        sigma = sigma * width
         base = init[np.arange(n) % len(init)]
         if m.initial_spread > 1:  # scales log-evenly over the spread, in random order
             ladder = m.initial_spread ** np.linspace(-1.0, 1.0, n)

@@ -60,6 +60,7 @@ __all__ = [
     "resolved_settings",
     "run_job",
     "run_sweep",
+    "same_config",
     "same_job",
     "same_settings",
 ]
@@ -246,10 +247,17 @@ def same_settings(stored: Any, job: Job) -> bool:
     when the job sets it to the value that behaves as the code did before it existed (its
     default, or its ``before_added`` value where the default has since changed), so that an
     upgrade does not make every finished run stale."""
+    return same_config(stored, resolved_settings(job), _config_class(job))
+
+
+def same_config(stored: Any, now: dict[str, Any], config_class: Any) -> bool:
+    """Whether a recorded config (``to_dict`` form, as JSON holds it) is the config ``now``:
+    equal, or equal but for settings added to ``config_class`` since it was recorded, each at
+    the value that behaves as the code did before it existed (:func:`same_settings`)."""
     if not isinstance(stored, dict):
         return False
-    defaults = rundir.jsonable(_as_before_added(job).to_dict())
-    return _same_but_added(stored, resolved_settings(job), defaults)
+    defaults = rundir.jsonable(config_class(**config_class.before_added).to_dict())
+    return _same_but_added(stored, now, defaults)
 
 
 # ---------------------------------------------------------------------------------- one job
