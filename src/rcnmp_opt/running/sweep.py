@@ -216,10 +216,9 @@ def _config_class(job: Job) -> Any:
     return get_algorithm(job.algo).config_class
 
 
-def _as_before_added(job: Job) -> Any:
-    """The job's config class at its defaults but for the settings whose default differs from
+def _as_before_added(cls: Any) -> Any:
+    """The config class ``cls`` at its defaults but for the settings whose default differs from
     the code before they existed (``before_added``): what a run recorded without them ran."""
-    cls = _config_class(job)
     return cls(**cls.before_added)
 
 
@@ -236,7 +235,7 @@ def same_job(recorded: Any, job: Job) -> bool:
     rest = {k: v for k, v in recorded.items() if k != "settings"}
     if rest != {k: v for k, v in now.items() if k != "settings"}:
         return False
-    defaults = rundir.jsonable(_as_before_added(job).flat())
+    defaults = rundir.jsonable(_as_before_added(_config_class(job)).flat())
     return _same_but_added(recorded["settings"], now["settings"], defaults)
 
 
@@ -256,7 +255,7 @@ def same_config(stored: Any, now: dict[str, Any], config_class: Any) -> bool:
     the value that behaves as the code did before it existed (:func:`same_settings`)."""
     if not isinstance(stored, dict):
         return False
-    defaults = rundir.jsonable(config_class(**config_class.before_added).to_dict())
+    defaults = rundir.jsonable(_as_before_added(config_class).to_dict())
     return _same_but_added(stored, now, defaults)
 
 
