@@ -10,8 +10,9 @@ implements two hooks:
 - ``_reset_task(options) -> (observation, info)``: draw or rebuild the task with
   ``self.np_random`` only; ``info`` must hold ``"initial_trajectory"``, shape ``(T, d)``.
 - ``_execute(trajectory) -> (reward, info)``: execute a validated, clipped reference of shape
-  ``(T, d)`` and score it; ``info`` holds ``executed`` ``(T, d)``, ``success`` and every reward
-  term by name. The base class adds ``clipped``.
+  ``(T, d)`` and score it; ``info`` holds ``executed`` ``(T, d)``, ``success`` (left out only
+  where the task has no goal to reach, as the open-loop Pusher) and every reward term by name.
+  The base class adds ``clipped``.
 """
 
 from __future__ import annotations

@@ -77,19 +77,22 @@ class OpenLoop(EpisodicTrajectoryEnv):
     from ``steps`` on zero (not applied); ``steps``; ``terminated`` and ``truncated`` (the
     inner episode's flags at its last step); ``final_observation`` (flattened, float64);
     ``success``, the inner environment's ``info["success"]`` or ``info["is_success"]`` at its
-    last step (False when it has neither); ``reward_return`` (the reward's only term); the sum
-    over the steps of every scalar ``reward_*`` term the inner environment reports; ``clipped``.
+    last step (absent when it has neither: a task without a goal, such as Pusher, reports no
+    success, so a method can tell it from one never reached); ``reward_return`` (the reward's
+    only term); the sum over the steps of every scalar ``reward_*`` term the inner environment
+    reports; ``clipped``.
 
     >>> env = OpenLoop("Pendulum-v1", horizon=50)
     >>> obs, info = env.reset()
     >>> env.action_space.shape, obs.shape
     ((50, 1), (3,))
     >>> _, reward, *_, info = env.step(info["initial_trajectory"])
-    >>> info["steps"], info["success"], reward < 0
+    >>> info["steps"], "success" in info, reward < 0
     (50, False, True)
 
     Version history:
-        - v0: first version.
+        - v0: first version; since 2026-12-18 ``success`` is left out where the inner
+          environment has none (it was False); rewards and observations are unchanged.
     """
 
     def __init__(
@@ -181,15 +184,17 @@ class OpenLoop(EpisodicTrajectoryEnv):
                 break
         executed = np.zeros_like(trajectory)
         executed[:steps] = trajectory[:steps]
-        success = inner_info.get("success", inner_info.get("is_success", False))
         info: dict[str, Any] = {
             "executed": executed,
             "steps": steps,
             "terminated": bool(terminated),
             "truncated": bool(truncated),
             "final_observation": self._flatten(observation),
-            "success": bool(success),
             **terms,
             "reward_return": total,
         }
+        for key in ("success", "is_success"):  # a task without a goal reports no success
+            if key in inner_info:
+                info["success"] = bool(inner_info[key])
+                break
         return total, info

@@ -23,6 +23,7 @@ import rcnmp_opt  # noqa: F401  (registers the environments)
 from rcnmp_opt.envs import BasisAction
 
 ENV_IDS = sorted(i for i, spec in gym.registry.items() if spec.namespace == "rcnmp")
+NO_SUCCESS_IDS = {"rcnmp/OpenLoopPusher-v0"}  # Pusher-v5 has no goal test, so no success
 
 # Advisory messages SB3 prints for any Box action that is not float32 in [-1, 1].
 SB3_ADVISORY = ("symmetric and normalized Box action space", "we recommend using np.float32")
@@ -118,7 +119,12 @@ def test_spaces_follow_the_contract(env_id: str) -> None:
     assert (terminated, truncated) == (True, False)
     assert isinstance(reward, float) and np.isfinite(reward)
     assert info["executed"].shape == space.shape
-    assert isinstance(info["success"], bool) and info["clipped"] is False
+    assert info["clipped"] is False
+    # every task reports success, except one with no goal to reach (success then left out, so
+    # that a method can tell "none reached" from "none to reach": restart_tasks="success")
+    no_goal = env_id in NO_SUCCESS_IDS
+    assert ("success" in info) is not no_goal, env_id
+    assert no_goal or isinstance(info["success"], bool)
     env.close()
 
 

@@ -292,7 +292,7 @@ def test_open_loop_classic_control_is_the_episode_return() -> None:
         assert (terminated, truncated) == (True, False)
         assert reward == total == out["reward_return"]
         np.testing.assert_array_equal(out["final_observation"], final)
-        assert out["steps"] == 40 and out["success"] is False
+        assert out["steps"] == 40 and "success" not in out  # Pendulum has no goal to reach
         np.testing.assert_array_equal(out["executed"], controls)
 
 
@@ -357,7 +357,7 @@ def test_open_loop_pusher_mujoco() -> None:
     controls = np.random.default_rng(0).uniform(-2, 2, (100, 7))
     _, reward, _, _, out = env.step(controls)
     total, final = _manual("Pusher-v5", 2, controls)
-    assert reward == total and out["steps"] == 100 and out["success"] is False
+    assert reward == total and out["steps"] == 100 and "success" not in out
     np.testing.assert_array_equal(out["final_observation"], final)
     terms = sum(v for k, v in out.items() if k.startswith("reward_") and k != "reward_return")
     assert terms == pytest.approx(reward)

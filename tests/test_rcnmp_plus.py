@@ -1215,11 +1215,16 @@ def test_local_mutations_can_stop_at_the_first_success() -> None:
 
 
 def _restart_run(
-    success_in: int | None, reward: Any = None, generations: int = 6, **settings: Any
+    success_in: int | None,
+    reward: Any = None,
+    generations: int = 6,
+    success_key: bool = True,
+    **settings: Any,
 ) -> tuple[RCNMPOptimizer, list[list[Any]]]:
     """Six generations on a cheap 1-D objective (or ``reward(generation, k)`` of the k-th
-    candidate); one rollout succeeds in generation ``success_in`` (None: never). Returns the
-    optimizer and each generation's candidates."""
+    candidate); one rollout succeeds in generation ``success_in`` (None: never); without
+    ``success_key`` the infos carry no ``success`` (a task with no goal). Returns the optimizer
+    and each generation's candidates."""
     opt = RCNMPOptimizer(
         np.zeros((T, 1)), seed=5, population_size=12, train_steps=5, train_steps_first=5,
         refine_fraction=0.0, **TINY, **settings,
@@ -1233,7 +1238,8 @@ def _restart_run(
             -float(np.abs(c.trajectory - target).mean()) if reward is None else reward(g, k)
             for k, c in enumerate(cands)
         ]
-        opt.tell(cands, rewards, [{"success": g == success_in and k == 0} for k in range(12)])
+        infos = [{"success": g == success_in and k == 0} for k in range(12)]
+        opt.tell(cands, rewards, infos if success_key else [{"steps": T}] * 12)
     return opt, told
 
 
@@ -1263,6 +1269,29 @@ def test_restart_draws_come_before_the_first_success_from_their_generation_on() 
     fresh_wide = np.stack([c.trajectory for g in wide[1:] for c in g if c.origin == RESTART_ORIGIN])
     ratio = float(np.std(fresh_wide) / np.std(fresh))
     assert 2.4 < ratio < 3.6, ratio
+
+
+def test_restart_draws_can_be_kept_to_tasks_that_report_success() -> None:
+    def counts(**settings: Any) -> tuple[RCNMPOptimizer, list[int]]:
+        opt, generations = _restart_run(
+            None, restart_draws=3, restart_after=2, restart_gain=None, **settings
+        )
+        return opt, [[c.origin for c in g].count(RESTART_ORIGIN) for g in generations]
+
+    # a task with no success key: drawn by default, never with restart_tasks="success"
+    assert counts(success_key=False)[1] == [0, 0, 3, 3, 3, 3]
+    opt, drawn = counts(success_key=False, restart_tasks="success")
+    assert drawn == [0] * 6 and not opt.reports_success
+    # a task that reports success (never reached here) gets them either way
+    opt, drawn = counts(restart_tasks="success")
+    assert drawn == [0, 0, 3, 3, 3, 3] and opt.reports_success and not opt.succeeded
+    # the flag survives a checkpoint
+    state = opt.state_dict()
+    fresh = RCNMPOptimizer(np.zeros((T, 1)), seed=5, population_size=12, **TINY)
+    fresh.load_state_dict(state)
+    assert fresh.reports_success
+    with pytest.raises(ValueError, match="restart_tasks"):
+        RCNMPConfig(restart_tasks="goal")
 
 
 def test_restart_draws_are_not_judged_by_the_step_size_and_are_off_by_default() -> None:

@@ -240,6 +240,8 @@ class PopulationSettings(SettingsGroup):
     """Draw only while the best gained at most this share of its lead over generation 0's mean."""
     restart_width: float = 1.0
     """The restart draws' noise, a multiple of the first population's (1: its own spread)."""
+    restart_tasks: Literal["all", "success"] = "all"
+    """Restart draws on every task, or only once a told info carried a ``success`` key."""
 
     def __post_init__(self) -> None:
         check_choice(self, "latents", LATENT_SAMPLERS)
@@ -252,6 +254,7 @@ class PopulationSettings(SettingsGroup):
         check_int(self, "restart_after", 1)
         check_number(self, "restart_gain", optional=True)
         check_number(self, "restart_width", positive=True)
+        check_choice(self, "restart_tasks", ("all", "success"))
         check_fraction(self, "momentum")
         check_number(self, "elite_scale")
         check_choice(self, "elite_adaptation", ("fixed", "step_size"))

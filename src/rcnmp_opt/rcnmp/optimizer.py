@@ -348,6 +348,8 @@ class RCNMPOptimizer(BaseOptimizer):
         """The best reward of a told rollout with sub-goals."""
         self.succeeded = False
         """Whether a told rollout's info reported ``success`` (``refine_start="success"``)."""
+        self.reports_success = False
+        """Whether a told info carried a ``success`` key at all (``restart_tasks="success"``)."""
         self.best_trace: list[float] = []
         """The best told reward after each told generation (``restart_gain``)."""
         self.first_mean = -math.inf
@@ -391,7 +393,12 @@ class RCNMPOptimizer(BaseOptimizer):
         n_local = (
             max(0, min(p.local_mutations, n - n_refine - n_drift - n_blend - 1)) if local else 0
         )
-        restart = not self.succeeded and self.generation >= p.restart_after and self._on_plateau()
+        restart = (
+            not self.succeeded
+            and (p.restart_tasks == "all" or self.reports_success)
+            and self.generation >= p.restart_after
+            and self._on_plateau()
+        )
         n_restart = (
             max(0, min(p.restart_draws, n - n_refine - n_drift - n_blend - n_local - 1))
             if restart
@@ -698,6 +705,9 @@ class RCNMPOptimizer(BaseOptimizer):
         self.succeeded = self.succeeded or any(
             bool(e.info.get("success")) for e in batch if e.info and not e.failed
         )
+        self.reports_success = self.reports_success or any(
+            "success" in e.info for e in batch if e.info
+        )
         if improved and reference is not None:
             self.drift_from = reference
         if not self.best_trace:  # a told reward that did not fail is finite (tell checks)
@@ -854,6 +864,7 @@ class RCNMPOptimizer(BaseOptimizer):
             **self.refinement.state_dict(),
             "stalled": self.stalled,
             "succeeded": self.succeeded,
+            "reports_success": self.reports_success,
             "best_trace": list(self.best_trace),
             "first_mean": None if math.isinf(self.first_mean) else self.first_mean,
             "refine_share": self.refine_share,
@@ -909,6 +920,7 @@ class RCNMPOptimizer(BaseOptimizer):
         self.refinement.load_state_dict(state)
         self.stalled = int(state.get("stalled", 0))
         self.succeeded = bool(state.get("succeeded", False))
+        self.reports_success = bool(state.get("reports_success", self.succeeded))
         self.best_trace = [float(b) for b in state.get("best_trace", [])]
         first_mean = state.get("first_mean")
         self.first_mean = -math.inf if first_mean is None else float(first_mean)
