@@ -1294,6 +1294,27 @@ def test_restart_draws_can_be_kept_to_tasks_that_report_success() -> None:
         RCNMPConfig(restart_tasks="goal")
 
 
+def test_restart_draws_can_wait_for_the_rewards_of_a_generation_to_collapse() -> None:
+    def counts(reward: Any, **settings: Any) -> list[int]:
+        _, generations = _restart_run(
+            None, reward, restart_draws=3, restart_after=2, restart_gain=None, **settings
+        )
+        return [[c.origin for c in g].count(RESTART_ORIGIN) for g in generations]
+
+    # best - mean halves every generation: 5.5, 2.75, 1.375, 0.69 (1/8 of the first's), ...
+    halving = lambda g, k: -k * 0.5**g  # noqa: E731
+    assert counts(halving) == [0, 0, 3, 3, 3, 3]
+    assert counts(halving, restart_spread=0.2) == [0, 0, 0, 0, 3, 3]
+    # a spread that stays as wide never opens the gate
+    assert counts(lambda g, k: -float(k), restart_spread=0.2) == [0] * 6
+    # the fresh draws' own rewards are left out of the spread: ranked worst by far, they would
+    # widen it and close the gate again in the next generation (the draws come last, k 9 to 11)
+    worst = lambda g, k: -1e6 if g >= 4 and k >= 9 else -k * 0.5**g  # noqa: E731
+    assert counts(worst, restart_spread=0.2) == [0, 0, 0, 0, 3, 3]
+    with pytest.raises(ValueError, match="restart_spread"):
+        RCNMPConfig(restart_spread=0.0)
+
+
 def test_restart_draws_are_not_judged_by_the_step_size_and_are_off_by_default() -> None:
     opt, _ = _restart_run(None, restart_draws=3, restart_after=1, restart_gain=None)
     cands = opt.ask()

@@ -242,6 +242,8 @@ class PopulationSettings(SettingsGroup):
     """The restart draws' noise, a multiple of the first population's (1: its own spread)."""
     restart_tasks: Literal["all", "success"] = "all"
     """Restart draws on every task, or only once a told info carried a ``success`` key."""
+    restart_spread: float | None = None
+    """Draw only while a generation's best - mean fell to this share of the first's (None: off)."""
 
     def __post_init__(self) -> None:
         check_choice(self, "latents", LATENT_SAMPLERS)
@@ -255,6 +257,7 @@ class PopulationSettings(SettingsGroup):
         check_number(self, "restart_gain", optional=True)
         check_number(self, "restart_width", positive=True)
         check_choice(self, "restart_tasks", ("all", "success"))
+        check_number(self, "restart_spread", positive=True, optional=True)
         check_fraction(self, "momentum")
         check_number(self, "elite_scale")
         check_choice(self, "elite_adaptation", ("fixed", "step_size"))

@@ -354,6 +354,10 @@ class RCNMPOptimizer(BaseOptimizer):
         """The best told reward after each told generation (``restart_gain``)."""
         self.first_mean = -math.inf
         """The mean reward of the first told generation's rollouts that did not fail."""
+        self.first_spread = math.nan
+        """Best minus mean reward of the first told generation (``restart_spread``)."""
+        self.last_spread = math.nan
+        """Best minus mean reward of the last told generation, fresh draws left out."""
         self.trained_steps = 0
         """Adam steps taken so far."""
         self.last_train_steps = 0
@@ -456,8 +460,15 @@ class RCNMPOptimizer(BaseOptimizer):
         """Whether the best told reward gained at most ``population.restart_gain`` of its lead
         over the first generation's mean in the last ``restart_after`` generations (always True
         when the gain is None, never before that many generations were told after the first; a
-        best or mean that is not finite, all rollouts failed, counts as a plateau)."""
+        best or mean that is not finite, all rollouts failed, counts as a plateau), and, with
+        ``population.restart_spread``, whether the last told generation's rewards collapsed: its
+        best minus its mean (fresh draws left out) at most that share of the first generation's
+        (an undefined spread, fewer than two rewards, counts as collapsed)."""
         p = self.config.population
+        if p.restart_spread is not None:
+            last, first = self.last_spread, self.first_spread
+            if math.isfinite(last) and math.isfinite(first) and last > p.restart_spread * first:
+                return False
         if p.restart_gain is None:
             return True
         trace, k = self.best_trace, p.restart_after
@@ -713,6 +724,11 @@ class RCNMPOptimizer(BaseOptimizer):
         if not self.best_trace:  # a told reward that did not fail is finite (tell checks)
             kept = [e.reward for e in batch if not e.failed]
             self.first_mean = float(np.mean(kept)) if kept else -math.inf
+        own = [e.reward for e in batch if not e.failed and e.candidate.origin != RESTART_ORIGIN]
+        spread = float(np.max(own) - np.mean(own)) if len(own) > 1 else math.nan
+        if not self.best_trace:
+            self.first_spread = spread
+        self.last_spread = spread
         self.best_trace.append(self._best_reward)
         model = [e.reward for e in batch if _from_model(e)]
         local = [e for e in batch if e.candidate.origin == REFINE_ORIGIN]
@@ -867,6 +883,8 @@ class RCNMPOptimizer(BaseOptimizer):
             "reports_success": self.reports_success,
             "best_trace": list(self.best_trace),
             "first_mean": None if math.isinf(self.first_mean) else self.first_mean,
+            "first_spread": None if math.isnan(self.first_spread) else self.first_spread,
+            "last_spread": None if math.isnan(self.last_spread) else self.last_spread,
             "refine_share": self.refine_share,
             "drift_step": self.drift_step,
             "momentum_step": self.momentum_step,
@@ -924,6 +942,8 @@ class RCNMPOptimizer(BaseOptimizer):
         self.best_trace = [float(b) for b in state.get("best_trace", [])]
         first_mean = state.get("first_mean")
         self.first_mean = -math.inf if first_mean is None else float(first_mean)
+        spreads = (state.get("first_spread"), state.get("last_spread"))
+        self.first_spread, self.last_spread = (math.nan if v is None else float(v) for v in spreads)
         self.refine_share = float(state.get("refine_share", self.config.population.refine_fraction))
         self.drift_step = float(state.get("drift_step", 1.0))
         self.momentum_step = float(state.get("momentum_step", 1.0))
