@@ -84,6 +84,13 @@ CHANGES: dict[str, tuple[str, ...]] = {
         "refine_start",
         "refine_share",
     ),
+    "fresh draws on a collapsed generation (bottle only)": (
+        "restart_draws",
+        "restart_gain",
+        "restart_width",
+        "restart_tasks",
+        "restart_spread",
+    ),
 }
 
 #: options the defaults leave off, measured switched on

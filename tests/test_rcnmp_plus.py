@@ -1223,11 +1223,14 @@ def _restart_run(
 ) -> tuple[RCNMPOptimizer, list[list[Any]]]:
     """Six generations on a cheap 1-D objective (or ``reward(generation, k)`` of the k-th
     candidate); one rollout succeeds in generation ``success_in`` (None: never); without
-    ``success_key`` the infos carry no ``success`` (a task with no goal). Returns the optimizer
-    and each generation's candidates."""
+    ``success_key`` the infos carry no ``success`` (a task with no goal). The draws' width and
+    gates are the option's first ones unless ``settings`` name them (as wide as the first
+    population, on every task, on a plateau of 1 %, no spread gate). Returns the optimizer and
+    each generation's candidates."""
+    first = dict(restart_width=1.0, restart_tasks="all", restart_gain=0.01, restart_spread=None)
     opt = RCNMPOptimizer(
         np.zeros((T, 1)), seed=5, population_size=12, train_steps=5, train_steps_first=5,
-        refine_fraction=0.0, **TINY, **settings,
+        refine_fraction=0.0, **TINY, **{**first, **settings},
     )  # fmt: skip
     target = np.sin(np.linspace(0, 3, T))[:, None]
     told = []
@@ -1278,7 +1281,7 @@ def test_restart_draws_can_be_kept_to_tasks_that_report_success() -> None:
         )
         return opt, [[c.origin for c in g].count(RESTART_ORIGIN) for g in generations]
 
-    # a task with no success key: drawn by default, never with restart_tasks="success"
+    # a task with no success key: drawn with restart_tasks="all", never with "success"
     assert counts(success_key=False)[1] == [0, 0, 3, 3, 3, 3]
     opt, drawn = counts(success_key=False, restart_tasks="success")
     assert drawn == [0] * 6 and not opt.reports_success
@@ -1315,15 +1318,21 @@ def test_restart_draws_can_wait_for_the_rewards_of_a_generation_to_collapse() ->
         RCNMPConfig(restart_spread=0.0)
 
 
-def test_restart_draws_are_not_judged_by_the_step_size_and_are_off_by_default() -> None:
+def test_restart_draws_are_not_judged_by_the_step_size_and_are_on_by_default() -> None:
     opt, _ = _restart_run(None, restart_draws=3, restart_after=1, restart_gain=None)
     cands = opt.ask()
     sigma = opt.step_size.sigma
     opt.tell(cands, [1e6 if c.origin == RESTART_ORIGIN else -1e6 for c in cands])
     assert opt.step_size.success_rate == 0.0 and opt.step_size.sigma < sigma
-    plain, generations = _restart_run(None)
-    assert plain.config.population.restart_draws == 0
+    _, generations = _restart_run(None, restart_draws=0)
     assert all(c.origin != RESTART_ORIGIN for cands in generations for c in cands)
+    # on by default since 2026-12-18: 4 a generation, 2.7 times as wide, only on a task that
+    # reports success and only while a generation's rewards have collapsed; off in the presets
+    p = RCNMPConfig().population
+    assert (p.restart_draws, p.restart_gain, p.restart_width) == (4, None, 2.7)
+    assert (p.restart_tasks, p.restart_spread) == ("success", 0.2)
+    for preset in ("paper", "via_points", "via_points_paper"):
+        assert RCNMPConfig.preset(preset).population.restart_draws == 0, preset
     bad_values = (
         {"restart_draws": -1}, {"restart_after": 0}, {"restart_draws": 1.5},
         {"restart_gain": -0.1}, {"restart_gain": "small"}, {"restart_width": 0.0},

@@ -232,17 +232,17 @@ class PopulationSettings(SettingsGroup):
     """The time scale of a local mutation's window, a share of the horizon (> 0)."""
     local_until: Literal["end", "success"] = "end"
     """Local mutations in every generation, or only until a told rollout reported success."""
-    restart_draws: int = 0
+    restart_draws: int = 4
     """Candidates a generation drawn afresh as the first population's, until a success (0: none)."""
     restart_after: int = 3
     """The first generation (0-based) with restart_draws; also the span restart_gain looks over."""
-    restart_gain: float | None = 0.01
+    restart_gain: float | None = None
     """Draw only while the best gained at most this share of its lead over generation 0's mean."""
-    restart_width: float = 1.0
+    restart_width: float = 2.7
     """The restart draws' noise, a multiple of the first population's (1: its own spread)."""
-    restart_tasks: Literal["all", "success"] = "all"
+    restart_tasks: Literal["all", "success"] = "success"
     """Restart draws on every task, or only once a told info carried a ``success`` key."""
-    restart_spread: float | None = None
+    restart_spread: float | None = 0.2
     """Draw only while a generation's best - mean fell to this share of the first's (None: off)."""
 
     def __post_init__(self) -> None:
@@ -512,6 +512,12 @@ _NO_LOCAL_SEARCH: dict[str, Any] = dict(
 settings, judged without one). The inert fields keep the values these presets always had, so
 their configs, and the runs made from them, stay the same when a local-search default moves."""
 
+_NO_RESTART: dict[str, Any] = dict(
+    restart_draws=0, restart_gain=0.01, restart_width=1.0, restart_tasks="all", restart_spread=None
+)
+"""No fresh draws before a first success (the paper's and the via-point settings, judged without
+them); the inert fields keep the values these presets always had, as in ``_NO_LOCAL_SEARCH``."""
+
 _PAPER: dict[str, Any] = dict(
     population_size=40,
     train_stop_tolerance=None,
@@ -545,6 +551,7 @@ _PAPER: dict[str, Any] = dict(
     replay_keep_elite=0,
     subgoal_blends=0,
     **_NO_LOCAL_SEARCH,
+    **_NO_RESTART,
 )
 """The published method's settings that RC-NMP+ changes (paper, bottle column)."""
 
@@ -590,6 +597,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "mutation_box_min": None,  # judged without the box floors (they do not act on it)
         "initial_noise_box_min": None,
         **_NO_LOCAL_SEARCH,
+        **_NO_RESTART,
     },
     "via_points_paper": {**_PAPER, **_VIA_POINTS},
 }
@@ -633,6 +641,8 @@ RCNMPConfig.before_added = {  # settings added off, then made the default
     "mutation_shape": "isotropic",
     "mutation_box_min": None,
     "initial_noise_box_min": None,
+    "restart_tasks": "all",
+    "restart_spread": None,
     **_NO_LOCAL_SEARCH,
 }
 RCNMPConfig.family_presets = {"via_points": "via_points"}
