@@ -13,8 +13,10 @@ changes):
     Beside the model's candidates: a local search around the rank-weighted mean of the elite's
     trajectories (``population.refine_search``; :mod:`rcnmp_opt.rcnmp.refine`), and
     blends of the best with rollouts that reached a sub-goal it misses (tasks that report
-    ``info["subgoals"]``; ``population.subgoal_blends``); as an option, mutations of the best in
-    one stretch of time (``population.local_mutations``, 0 by default).
+    ``info["subgoals"]``; ``population.subgoal_blends``); before a first success, on a task that
+    reports ``success`` and once a generation's rewards have collapsed, fresh wide draws around
+    the initial trajectories (``population.restart_draws``, ``restart_spread``); as an option,
+    mutations of the best in one stretch of time (``population.local_mutations``, 0 by default).
 
 ``tell`` (:meth:`RCNMPOptimizer._update`), once the generation is complete
     6. buffer: the scored trajectories enter the replay buffer under its retention policy;
