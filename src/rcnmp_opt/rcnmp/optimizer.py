@@ -723,14 +723,12 @@ class RCNMPOptimizer(BaseOptimizer):
         )
         if improved and reference is not None:
             self.drift_from = reference
+        own = [e.reward for e in batch if not e.failed and e.candidate.origin != RESTART_ORIGIN]
+        self.last_spread = float(np.max(own) - np.mean(own)) if len(own) > 1 else math.nan
         if not self.best_trace:  # a told reward that did not fail is finite (tell checks)
             kept = [e.reward for e in batch if not e.failed]
             self.first_mean = float(np.mean(kept)) if kept else -math.inf
-        own = [e.reward for e in batch if not e.failed and e.candidate.origin != RESTART_ORIGIN]
-        spread = float(np.max(own) - np.mean(own)) if len(own) > 1 else math.nan
-        if not self.best_trace:
-            self.first_spread = spread
-        self.last_spread = spread
+            self.first_spread = self.last_spread
         self.best_trace.append(self._best_reward)
         model = [e.reward for e in batch if _from_model(e)]
         local = [e for e in batch if e.candidate.origin == REFINE_ORIGIN]
